@@ -92,11 +92,11 @@ def run_from_args(args: argparse.Namespace) -> int:
                 break
             continue
         e, k = msg["episode"], msg["tick"]
-        if e != batch.episode:
-            if k != 0:
-                continue  # joined mid-episode: wait for the next episode's first tick
+        if k == 0:  # a new episode, or one flown again by a restarted leader (--resume)
             batch.begin(e, msg["x"], msg["y"], msg["psi"])
             newest = msg  # the start is known exactly
+        elif e != batch.episode:
+            continue  # joined mid-episode: wait for the next episode's first tick
         elif link is None:
             newest = msg
         else:

@@ -1,16 +1,24 @@
 """The leader: flies the stochastic model, broadcasts its state and the command it will hold
 at every tick (open point 2), and drives the episode clock.
 
-Lockstep clock: each tick waits until every live follower node has acknowledged it (the
-live set comes from liveliness tokens, so a dead follower drops out at once) or until the
-deadline. Real-time clock: one tick every 1/speed seconds, whatever the followers do.
+Lockstep clock: each tick waits until every follower node that was alive at the start of the
+episode and is still alive has acknowledged it (the live set comes from liveliness tokens, so
+a dead follower drops out at once; one that joins mid-episode is waited for from the next
+episode, the first it flies), or until the deadline. Real-time clock: one tick every 1/speed
+seconds, whatever the followers do.
+
+The table's episode counter holds the episode in progress, and once an episode has ended, the
+next one: a leader restarted with ``--resume`` continues there (an episode cut short by the
+crash is flown again from its first tick).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
+from pathlib import Path
 
 from swarm.params import model_by_name
 from swarm.trainer import LEADER, LearnerConfig, Trainer
@@ -26,6 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=float, default=1.0, help="Real-time speed factor (ticks per second).")
     p.add_argument("--deadline", type=float, default=2.0,
                    help="Lockstep: the longest a tick waits for the followers' acknowledgements [s].")
+    p.add_argument("--max-rate", type=float, default=0.0,
+                   help="Lockstep: at most this many ticks per second, e.g. to watch a run or to soak it "
+                        "(0: as fast as the followers allow).")
     p.add_argument("--wait-followers", type=int, default=0,
                    help="Before the first episode, wait until this many follower nodes are alive.")
     p.add_argument("--wait-nodes", default="",
@@ -35,6 +46,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--create-table", action="store_true",
                    help="Create the shared Q-table --table (one node per terminal); the leader then owns it and "
                         "removes it when it ends. `swarm up` creates the table itself.")
+    p.add_argument("--resume", action="store_true",
+                   help="Restart the leader of a run in progress (after a crash): attach to the existing table "
+                        "--table and continue at the episode counter in its header (an episode cut short is flown "
+                        "again). If the table's creator has died, this leader takes over its ownership and removes "
+                        "the table at the end. If the table is gone, it is re-created from --checkpoint. With "
+                        "--create-table: resume if there is a table or checkpoint to resume from, else start afresh. "
+                        "Give the run's other options unchanged.")
+    p.add_argument("--checkpoint", default=None,
+                   help="Save the table to this .npz file (atomically) every --checkpoint-every episodes, after the "
+                        "last one and when the leader is stopped; --resume restores from it if the table is gone.")
+    p.add_argument("--checkpoint-every", type=int, default=10,
+                   help="Episodes between two checkpoints (with --checkpoint).")
     p.add_argument("--plan-barrier", action="store_true",
                    help="Lockstep: start episode e+1 only when a live planner has finished planning after episode e "
                         "(Algorithm 2's order; by default the planner runs concurrently and may skip episodes).")
@@ -43,21 +66,104 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "so that the curve is measured at the start of the episode (0: do not wait).")
 
 
+def check_args(args: argparse.Namespace) -> None:
+    """Reject bad values with one clear message before anything starts (no session, no table)."""
+    def bad(msg: str) -> None:
+        raise SystemExit(f"swarm node leader: {msg}")
+
+    try:
+        model_by_name(args.model)
+    except ValueError as exc:
+        bad(str(exc))
+    if args.episodes < 1 or args.steps < 1:
+        bad("--episodes and --steps must be >= 1")
+    if args.seed < 0:
+        bad("--seed must be >= 0")
+    if args.clock == "realtime" and not (args.speed > 0 and math.isfinite(args.speed)):
+        bad("--speed must be > 0")
+    if not (args.deadline > 0 and math.isfinite(args.deadline)):
+        bad("--deadline must be > 0")
+    if not (args.max_rate >= 0 and math.isfinite(args.max_rate)):
+        bad("--max-rate must be >= 0")
+    if args.wait_followers < 0 or not args.startup_timeout >= 0:
+        bad("--wait-followers and --startup-timeout must be >= 0")
+    if args.eval_barrier < 0:
+        bad("--eval-barrier must be >= 0")
+    if args.checkpoint_every < 1:
+        bad("--checkpoint-every must be >= 1")
+    if (args.create_table or args.resume) and not args.table:
+        bad("--create-table and --resume need --table NAME (e.g. flocking-<run>)")
+    if args.table:
+        from shared.qtable import validate_name
+
+        try:
+            validate_name(args.table)
+        except ValueError as exc:
+            bad(f"--table: {exc}")
+    if args.checkpoint:
+        if not args.table:
+            bad("--checkpoint needs --table")
+        ck = Path(args.checkpoint)
+        if not ck.parent.is_dir():
+            bad(f"--checkpoint: no such directory {str(ck.parent)!r}")
+        if ck.is_dir():
+            bad(f"--checkpoint: {str(ck)!r} is a directory")
+
+
+def open_table(name: str, run: str, *, create: bool, resume: bool, checkpoint: str | None):
+    """The leader's handle on the shared table, the first episode to fly, and how it was opened.
+
+    ``how`` is ``created`` (a fresh table, episode 0), ``attached`` (someone else's table, e.g.
+    the launcher's, episode 0), ``resumed`` (``--resume``: the live creator keeps ownership),
+    ``adopted`` (``--resume`` after the creator died: this leader becomes the owner) or
+    ``restored`` (``--resume``, the segment was gone: re-created from the checkpoint). Raises
+    SystemExit with a clear message when there is nothing to resume from.
+    """
+    from shared.qtable import SharedQTable, load_checkpoint
+
+    if not resume:
+        if create:
+            return SharedQTable.create(name, run_id=run), 0, "created"
+        return SharedQTable.attach(name, run_id=run, writer=False), 0, "attached"
+    try:
+        table = SharedQTable.adopt(name, run_id=run)
+        return table, table.episode, "adopted"
+    except PermissionError:  # its creator (a launcher, or a leader still running) keeps it
+        table = SharedQTable.attach(name, run_id=run, writer=False)
+        return table, table.episode, "resumed"
+    except FileNotFoundError:
+        pass
+    if checkpoint and Path(checkpoint).is_file():
+        try:
+            ck = load_checkpoint(checkpoint)
+        except (ValueError, OSError) as exc:
+            raise SystemExit(f"--resume: cannot restore from {checkpoint}: {exc}") from None
+        if ck.run_id != run:
+            raise SystemExit(f"--resume: checkpoint {checkpoint} is from run {ck.run_id!r}, not {run!r}")
+        table = SharedQTable.create(name, run_id=run, init=ck.q)
+        table.episode = ck.episode
+        return table, ck.episode, "restored"
+    if create:
+        return SharedQTable.create(name, run_id=run), 0, "created"
+    raise SystemExit(f"--resume: there is no table {name!r} to resume"
+                     + (f" and no checkpoint {checkpoint}" if checkpoint else " (and no --checkpoint)"))
+
+
 def run_from_args(args: argparse.Namespace) -> int:
-    if args.clock == "realtime" and not args.speed > 0:
-        raise SystemExit("--speed must be > 0")
+    check_args(args)
     model = model_by_name(args.model)
-    node = Node(args, "leader")
     tr = Trainer(model, LearnerConfig(algorithm="q", followers=1, episodes=args.episodes, steps=args.steps,
                                       seed=args.seed))
-    table = None
-    if args.create_table and not args.table:
-        raise SystemExit("--create-table needs --table NAME (e.g. flocking-<run>)")
+    table, first, how = None, 0, None
     if args.table:
-        from shared.qtable import SharedQTable
-
-        table = (SharedQTable.create(args.table, run_id=args.run) if args.create_table
-                 else SharedQTable.attach(args.table, run_id=args.run, writer=False))
+        try:
+            table, first, how = open_table(args.table, args.run, create=args.create_table, resume=args.resume,
+                                           checkpoint=args.checkpoint)
+        except (FileExistsError, FileNotFoundError, ValueError) as exc:
+            raise SystemExit(f"swarm node leader: {exc}") from None
+        if args.resume:
+            print(f"[leader] resuming run {args.run} at episode {first} ({how} table {args.table})", file=sys.stderr)
+    node = Node(args, "leader")
     followers = node.watch_alive("follower")
     others = {r: node.watch_alive(r) for r in filter(None, args.wait_nodes.split(","))}
     acks: dict[tuple[int, int], set[str]] = {}
@@ -70,6 +176,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     planned = {"episode": -1}
     if args.plan_barrier:
         node.subscribe(f"{node.keys.base}/status/*", "status")
+    node.counters["first_episode"] = first
+    node.counters["episodes"] = first  # the run's episodes done so far
 
     def handle(item) -> None:
         """Book-keeping for messages that arrive while the leader waits for something else."""
@@ -82,19 +190,32 @@ def run_from_args(args: argparse.Namespace) -> int:
             gammas.add(m["episode"])
         elif tag == "status" and m["role"] == "planner":
             planned["episode"] = max(planned["episode"], int(m["counters"].get("planned_episode", -1)))
+
+    def checkpoint() -> None:
+        if args.checkpoint and table is not None:
+            t = time.perf_counter()
+            table.checkpoint(args.checkpoint)
+            node.counters["checkpoints"] += 1
+            node.counters["checkpoint_seconds"] += time.perf_counter() - t
+
     node.ready()
     t_end = time.time() + args.startup_timeout
     while time.time() < t_end and not node.stop.is_set() and (
             len(followers) < args.wait_followers or any(not s for s in others.values())):
         node.get(0.05)
     ticks = timeouts = 0
+    lockstep = args.clock == "lockstep"
+    plan_expected: set[str] = set()
     t0 = time.perf_counter()
-    for e in range(args.episodes):
+    for e in range(first, args.episodes):
         if node.stop.is_set():
             break
-        if args.plan_barrier and args.clock == "lockstep" and e > 0:
+        # the barriers wait only for nodes that were alive when the awaited work began: a planner
+        # or evaluator restarted meanwhile never saw its trigger and would never answer
+        if args.plan_barrier and lockstep and e > first:
             t_wait = time.perf_counter() + 120.0
-            while planners and planned["episode"] < e - 1 and time.perf_counter() < t_wait and not node.stop.is_set():
+            while (plan_expected & planners) and planned["episode"] < e - 1 and time.perf_counter() < t_wait \
+                    and not node.stop.is_set():
                 handle(node.get(0.05))
         if args.plan_barrier:
             print(f"[leader] episode {e} starts; planner has planned up to {planned['episode']}", file=sys.stderr)
@@ -102,17 +223,25 @@ def run_from_args(args: argparse.Namespace) -> int:
         lead = tr._fly_leader(LEADER, use_model=False)  # the same flight as the in-process trainer's
         if table is not None:
             table.episode = e
+        for key in [key for key in acks if key[0] < e]:  # late acks of past episodes
+            del acks[key]
+        eval_expected = set(evaluators)
         node.put(node.keys.clock, "clock", episode=e, tick=0, phase="start", episodes=args.episodes,
                  steps=args.steps, followers=len(followers))
-        if args.eval_barrier and args.clock == "lockstep" and e % args.eval_barrier == 0:
+        if args.eval_barrier and lockstep and e % args.eval_barrier == 0:
             t_wait = time.perf_counter() + 60.0
-            while evaluators and e not in gammas and time.perf_counter() < t_wait and not node.stop.is_set():
+            while (eval_expected & evaluators) and e not in gammas and time.perf_counter() < t_wait \
+                    and not node.stop.is_set():
                 handle(node.get(0.05))
+        # the followers this episode waits for: those alive now (they get its first tick); a
+        # follower that joins later waits for the next episode's first tick, so it is not awaited
+        expected = set(followers)
         next_t = time.perf_counter()
         for k in range(args.steps + 1):
             if node.stop.is_set():
                 break
             row = lead[k]
+            t_tick = time.perf_counter()
             node.put(node.keys.leader_state, "leader_state", episode=e, tick=k, x=float(row[0]), y=float(row[1]),
                      psi=float(row[2]), roll=int(row[3]), command=int(row[4]), time=time.time())
             if k > 0:
@@ -122,43 +251,61 @@ def run_from_args(args: argparse.Namespace) -> int:
                          roll=int(prev[3]), action=int(prev[4]), x2=float(row[0]), y2=float(row[1]),
                          psi2=float(row[2]), end_roll=float(row[5]))
             ticks += 1
-            if args.clock == "realtime":
+            if not lockstep:
                 next_t += 1.0 / args.speed
                 while not node.stop.is_set() and time.perf_counter() < next_t:
                     node.get(max(0.0, min(0.05, next_t - time.perf_counter())))
                 continue
-            deadline = time.perf_counter() + args.deadline
+            deadline = t_tick + args.deadline
             while not node.stop.is_set():
                 got = acks.get((e, k), set())
-                if followers and followers <= got:
+                waiting = expected & followers  # a follower that died meanwhile is no longer awaited
+                if waiting and waiting <= got:
                     break
-                if not followers and args.wait_followers == 0:
-                    break
+                if not waiting and (followers or args.wait_followers == 0):
+                    break  # nobody who can answer this tick: a joiner starts at the next episode
                 left = deadline - time.perf_counter()
                 if left <= 0:
                     timeouts += 1
                     break
                 handle(node.get(min(left, 0.05)))
             acks.pop((e, k), None)
-        node.put(node.keys.clock, "clock", episode=e, tick=args.steps, phase="end", episodes=args.episodes,
-                 steps=args.steps, followers=len(followers))
-        node.counters["episodes"] = e + 1
-        node.counters["ticks"] = ticks
-        node.counters["tick_timeouts"] = timeouts
-        node.status("running")
-    if args.plan_barrier and args.clock == "lockstep":  # the last episode's planning, before the final evaluation
+            if args.max_rate > 0:
+                t_next = t_tick + 1.0 / args.max_rate
+                while not node.stop.is_set() and time.perf_counter() < t_next:
+                    handle(node.get(max(0.0, min(0.05, t_next - time.perf_counter()))))
+        else:  # the episode ran to its end (not stopped)
+            plan_expected = set(planners)
+            node.put(node.keys.clock, "clock", episode=e, tick=args.steps, phase="end", episodes=args.episodes,
+                     steps=args.steps, followers=len(followers))
+            if table is not None:
+                table.episode = e + 1
+            node.counters["episodes"] = e + 1
+            node.counters["ticks"] = ticks
+            node.counters["tick_timeouts"] = timeouts
+            if (e + 1) % args.checkpoint_every == 0 or e + 1 == args.episodes:
+                checkpoint()
+            node.status("running")
+            continue
+        break  # stopped in the middle of an episode
+    if args.plan_barrier and lockstep and not node.stop.is_set():  # the last planning, before the final evaluation
         t_wait = time.perf_counter() + 120.0
-        while planners and planned["episode"] < args.episodes - 1 and time.perf_counter() < t_wait \
-                and not node.stop.is_set():
+        while (plan_expected & planners) and planned["episode"] < args.episodes - 1 \
+                and time.perf_counter() < t_wait and not node.stop.is_set():
             handle(node.get(0.05))
     elapsed = time.perf_counter() - t0
+    stopped = node.stop.is_set()
     node.put(node.keys.clock, "clock", episode=args.episodes, tick=0, phase="done", episodes=args.episodes,
              steps=args.steps, followers=len(followers))
+    if stopped and node.counters["episodes"] < args.episodes:
+        checkpoint()  # a later --resume continues from here
     time.sleep(0.2)
     if table is not None:
         table.close()
         if table.owner:
             table.unlink()
     node.close({"node": node.name, "role": "leader", "episodes": int(node.counters["episodes"]), "ticks": ticks,
-                "tick_timeouts": timeouts, "seconds": elapsed, "ticks_per_s": ticks / elapsed if elapsed else 0.0})
+                "tick_timeouts": timeouts, "seconds": elapsed, "ticks_per_s": ticks / elapsed if elapsed else 0.0,
+                "first_episode": first, "table": how, "stopped": stopped,
+                "checkpoints": int(node.counters["checkpoints"])})
     return 0

@@ -4,6 +4,10 @@
 ``--mode episode`` plans N_p simulated followers after each on-line episode ends, within a
 wall-clock budget, as Algorithm 2 does but in its own process; ``--mode continuous`` plans
 chunk after chunk for as long as the run lasts.
+
+A planner restarted in the middle of a run (after a crash) attaches to the table and learns
+its internal models afresh from the transitions it receives from then on: the models are not
+checkpointed, the table is.
 """
 
 from __future__ import annotations
@@ -82,6 +86,9 @@ def run_from_args(args: argparse.Namespace) -> int:
         if args.mode == "episode" and want_plan is None:
             continue
         if tr.model_f.counts.sum() == 0:
+            if want_plan is not None:  # nothing to plan from (e.g. just restarted): done with this episode
+                node.counters["planned_episode"] = want_plan
+                node.status("running")
             want_plan = None
             time.sleep(0.05)
             continue

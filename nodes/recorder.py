@@ -13,7 +13,9 @@ Crash safety: chunks are small (:data:`CHUNK_SIZE`) and the file is flushed afte
 the MCAP writer makes (it writes whole records: a chunk, its message indexes), and the chunk in
 progress is closed at least every ``flush_interval`` seconds, so a killed recorder loses at most
 the last chunk; ``evaluation.analyze.read_recording`` reads such a file up to its last
-complete chunk.
+complete chunk. A file is never replaced unless asked (``--force``); a recorder restarted after a
+crash with ``--new-file`` writes the next free ``<stem>.<n>.mcap`` beside its predecessor's file,
+which stays as the crash left it.
 
 Zenoh callbacks run on Zenoh's threads: they only timestamp the sample and put it on a queue;
 one writer thread validates and writes.
@@ -109,11 +111,16 @@ class Recorder:
     ``session`` may be ``None``: then nothing is subscribed and samples come only through
     :meth:`feed` / :meth:`feed_liveliness` (replay, tests). Use :meth:`start` then :meth:`stop`
     (or a ``with`` block); :meth:`stop` finishes the file and returns :meth:`summary`.
+
+    An existing ``path`` is replaced only with ``overwrite=True``; otherwise :meth:`start` raises
+    FileExistsError, or with ``new_file=True`` writes the first free ``<stem>.<n><suffix>``
+    (n = 1, 2, ...) instead and sets :attr:`path` to it. Files are created exclusively
+    (``O_EXCL``), so two recorders never write into one file.
     """
 
     def __init__(self, run: str, path: str | Path, session: Any = None, *, chunk_size: int = CHUNK_SIZE,
                  flush_interval: float | None = 1.0, compression: str = "zstd", overwrite: bool = True,
-                 fsync: bool = False, log: IO[str] | None = None):
+                 new_file: bool = False, fsync: bool = False, log: IO[str] | None = None):
         self.run = check_run(run)
         self.keys = Keys(self.run)
         self.path = Path(path)
@@ -123,6 +130,7 @@ class Recorder:
         self.compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                             "none": CompressionType.NONE}[compression]
         self.overwrite = overwrite
+        self.new_file = new_file
         self.fsync = fsync
         self.log = log if log is not None else sys.stderr
         self.liveliness_topic = f"{self.keys.base}/{LIVELINESS_TOPIC}"
@@ -152,10 +160,8 @@ class Recorder:
     def start(self) -> Recorder:
         if self._started:
             raise RuntimeError("recorder already started")
-        if self.path.exists() and not self.overwrite:
-            raise FileExistsError(f"{self.path} exists (pass overwrite=True / --force to replace it)")
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = _FlushingFile(open(self.path, "wb"), fsync=self.fsync)  # closed in stop()
+        self._file = _FlushingFile(self._open(), fsync=self.fsync)  # closed in stop()
         self._writer = Writer(self._file, chunk_size=self.chunk_size, compression=self.compression)
         self._writer.start(profile="", library="flocking-swarm recorder")
         self._started = True
@@ -166,6 +172,26 @@ class Recorder:
             self._subs.append(self.session.liveliness().declare_subscriber(
                 f"{self.keys.base}/alive/**", self._on_liveliness, history=True))
         return self
+
+    def _open(self) -> IO[bytes]:
+        """Open the output file (see the class docstring for what happens if it exists)."""
+        if self.overwrite:
+            return open(self.path, "wb")  # noqa: SIM115 - closed in stop()
+        try:
+            return open(self.path, "xb")  # noqa: SIM115
+        except FileExistsError:
+            if not self.new_file:
+                raise FileExistsError(f"{self.path} exists (pass overwrite=True / --force to replace it)") from None
+        stem, suffix = self.path.stem, self.path.suffix
+        for n in range(1, 100_000):
+            candidate = self.path.with_name(f"{stem}.{n}{suffix}")
+            try:
+                f = open(candidate, "xb")  # noqa: SIM115
+            except FileExistsError:
+                continue
+            self.path = candidate
+            return f
+        raise FileExistsError(f"no free file name {stem}.<n>{suffix} beside {self.path}")
 
     def stop(self, timeout: float = 10.0) -> dict[str, Any]:
         """Stop receiving, write what is queued, finish the MCAP (summary and footer), close it."""
@@ -350,7 +376,7 @@ def _status(pub: Any, run: str, node: str, state: str, rec: Recorder) -> None:
 def run(run_id: str, out: str | Path, session: Any, *, node: str = "recorder", duration: float | None = None,
         stop: threading.Event | None = None, linger: float = 0.5, status_period: float = 1.0,
         chunk_size: int = CHUNK_SIZE, flush_interval: float | None = 1.0, compression: str = "zstd",
-        overwrite: bool = True, log: IO[str] | None = None) -> dict[str, Any]:
+        overwrite: bool = True, new_file: bool = False, log: IO[str] | None = None) -> dict[str, Any]:
     """Record until ``stop`` is set, ``duration`` seconds have passed, or ``linger`` seconds after
     a ``clock`` message with phase ``done``; meanwhile hold the liveliness token
     ``Keys(run).alive("recorder", node)`` and publish a status message every ``status_period``
@@ -359,7 +385,7 @@ def run(run_id: str, out: str | Path, session: Any, *, node: str = "recorder", d
     node = check_node(node)
     stop = stop if stop is not None else threading.Event()
     rec = Recorder(run_id, out, session, chunk_size=chunk_size, flush_interval=flush_interval,
-                   compression=compression, overwrite=overwrite, log=log)
+                   compression=compression, overwrite=overwrite, new_file=new_file, log=log)
     status_pub = session.declare_publisher(keys.status(node))
     token = None
     try:
@@ -398,6 +424,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common(p, "recorder")
     p.add_argument("--out", default=None, help="MCAP file to write (default: <run>.mcap).")
     p.add_argument("--force", action="store_true", help="Replace the output file if it exists.")
+    p.add_argument("--new-file", action="store_true",
+                   help="If the output file exists (e.g. the file of a recorder that crashed), write the first free "
+                        "<stem>.1.mcap, <stem>.2.mcap, ... beside it instead, leaving it untouched: restart a "
+                        "crashed recorder with its command line unchanged. The JSON summary names the file written.")
     p.add_argument("--duration", type=float, default=None,
                    help="Stop after this many seconds (default: at the clock's 'done', or on SIGTERM/SIGINT).")
     p.add_argument("--linger", type=float, default=0.5, help="Seconds to keep recording after the clock's 'done'.")
@@ -412,8 +442,12 @@ def run_from_args(args: argparse.Namespace) -> int:
         run_id = check_run(args.run)
         node = check_node(args.node or f"recorder-{os.getpid()}")
         out = Path(args.out or f"{run_id}.mcap")
-        if out.exists() and not args.force:
-            raise FileExistsError(f"{out} exists (pass --force to replace it)")
+        if args.force and args.new_file:
+            raise ValueError("--force and --new-file exclude each other")
+        if out.exists() and not (args.force or args.new_file):
+            raise FileExistsError(f"{out} exists (pass --force to replace it, or --new-file to write a new one)")
+        if args.chunk_size < 1 or (args.duration is not None and not args.duration > 0) or not args.linger >= 0:
+            raise ValueError("--chunk-size must be >= 1, --duration > 0 and --linger >= 0")
         spec = spec_from(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect, args.zenoh_config)
     except (ValueError, FileExistsError) as exc:
         print(f"recorder: {exc}", file=sys.stderr)
@@ -427,7 +461,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     session = open_session(spec)
     try:
         summary = run(run_id, out, session, node=node, duration=args.duration, stop=stop, linger=args.linger,
-                      chunk_size=args.chunk_size, compression=args.compression, overwrite=True)
+                      chunk_size=args.chunk_size, compression=args.compression, overwrite=args.force,
+                      new_file=args.new_file)
     finally:
         session.close()
     print(json.dumps({k: summary[k] for k in ("path", "messages", "rejected", "topics", "rejected_by")}), flush=True)

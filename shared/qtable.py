@@ -22,7 +22,7 @@ offset  size   type        field
 20      4      u32         reserved, 0 (pads the shape to an 8-byte boundary)
 24      64     8 × u64     shape; entries past ndim are 0
 88      32     32s         run id, ASCII, NUL padded (at most 32 bytes, no NUL inside)
-120     8      u64         creator pid
+120     8      u64         creator pid (the owner's after :meth:`SharedQTable.adopt`)
 128     8      u64         episode counter           (u64 word 16 of the header)
 136     8      u64         writer count              (u64 word 17 of the header)
 144     8      f64         created, unix time [s]
@@ -60,7 +60,10 @@ after opening it, for attachers *and* for the creator (on Python >= 3.13 it pass
   with :meth:`SharedQTable.unlink` (idempotent; ``with SharedQTable.create(...)`` does it on
   exit). If the creator crashes, the segment survives, which keeps the learned table for
   inspection or checkpointing; :func:`clean_stale` (the ``swarm clean`` command) removes
-  segments whose creator pid is dead.
+  segments whose creator pid is dead;
+- a process that takes over from a crashed creator calls :meth:`SharedQTable.adopt`: it writes
+  its own pid into the header's creator field and becomes the owner, so the segment is still
+  removed exactly once, by whoever owns it when the run ends.
 
 Because the tracker is bypassed, :meth:`SharedQTable.unlink` and :func:`clean_stale` call
 ``shm_unlink`` directly, never ``SharedMemory.unlink`` (which would send the tracker a second
@@ -140,6 +143,8 @@ _EPISODE_WORD = 16
 """Index of the episode counter in the header viewed as 32 little-endian u64 words (byte 128)."""
 _WRITERS_WORD = 17
 """Index of the writer count (byte 136)."""
+_CREATOR_WORD = 15
+"""Index of the creator pid (byte 120); :meth:`SharedQTable.adopt` rewrites it."""
 _NAME_RE = re.compile(r"[A-Za-z0-9._-]{1,200}")
 _SHM_TRACK_KW = "track" in inspect.signature(shared_memory.SharedMemory.__init__).parameters
 
@@ -166,7 +171,7 @@ _FROMBUFFER_PINS = _frombuffer_pins()
 
 assert struct.calcsize(HEADER_FORMAT) == 152
 assert struct.calcsize(HEADER_FORMAT) <= HEADER_SIZE and DATA_OFFSET % 64 == 0
-assert 8 * _EPISODE_WORD == 128 and 8 * _WRITERS_WORD == 136
+assert 8 * _EPISODE_WORD == 128 and 8 * _WRITERS_WORD == 136 and 8 * _CREATOR_WORD == 120
 
 
 # --------------------------------------------------------------------------- header
@@ -397,6 +402,28 @@ class SharedQTable:
             raise
         if writer:
             self._hdr[_WRITERS_WORD] += np.uint64(1)  # not atomic; informational
+        return self
+
+    @classmethod
+    def adopt(
+        cls, name: str, run_id: str | None = None, writer: bool = False, *, shape: tuple[int, ...] | None = Q_SHAPE
+    ) -> SharedQTable:
+        """Attach to a segment whose creator has died and take over its ownership.
+
+        For a process that restarts the run of a crashed creator (``swarm node leader --resume``):
+        the header's creator pid becomes this process's (so :func:`clean_stale` no longer sees the
+        segment as stale) and the handle is the owner, which removes the segment with
+        :meth:`unlink` when the run ends. Raises what :meth:`attach` raises, and PermissionError if
+        the creator is still alive (it still owns the segment; attach instead). Two processes
+        adopting at the same instant are not detected: run one leader per run.
+        """
+        self = cls.attach(name, run_id=run_id, writer=writer, shape=shape)
+        pid = int(self._hdr[_CREATOR_WORD])
+        if pid != os.getpid() and _pid_alive(pid):
+            self.close()
+            raise PermissionError(f"the creator of {name!r} (pid {pid}) is alive and owns it")
+        self._hdr[_CREATOR_WORD] = np.uint64(os.getpid())  # plain aligned 8-byte store
+        self._owner = True
         return self
 
     # ------------------------------------------------------------ properties
