@@ -206,7 +206,7 @@ class Observer:
     liveliness change of the run, timestamped on arrival."""
 
     KEYS = {"clock": "clock", "status/*": "status", "follower/*/ack": "ack", "eval/gamma": "gamma",
-            "leader/state": "leader_state"}
+            "leader/state": "leader_state", "follower/f0/state": "follower_state"}
 
     def __init__(self, run: str, endpoint: str):
         self.run = run
@@ -334,8 +334,10 @@ def test_a_swarm_survives_the_crash_of_each_node_in_turn(tmp_path):
         done_ep = max(m["episode"] for m in obs.of("clock", phase="end"))
         assert done_ep < EPISODES - 10, "the run nearly ended before the leader could be killed: too slow a machine?"
 
-        # 5: the leader, the table's creator
+        # 5: the leader, the table's creator, in the middle of an episode (at its tick 3)
         creator = procs["leader"].pid
+        t_now = time.time()
+        _wait(lambda: obs.of("leader_state", since=t_now, tick=3), 30, "a tick 3")
         _kill(procs["leader"])
         t_leader = time.time()
         # the table survives its creator, and its header says where the run stands
@@ -376,6 +378,14 @@ def test_a_swarm_survives_the_crash_of_each_node_in_turn(tmp_path):
     assert ends == set(range(EPISODES))
     starts_after = [m["episode"] for m in obs.of("clock", since=t_leader, phase="start")]
     assert starts_after[0] == resume_at and starts_after == list(range(resume_at, EPISODES))
+    # the episode cut short is flown again from its first tick: the followers start it afresh,
+    # from the very states they started it from the first time (the same random streams)
+    assert resume_at in [m["episode"] for t, m in obs.timed("clock") if t < t_leader and m["phase"] == "start"]
+    first_fly = [m for t, m in obs.timed("follower_state") if t < t_leader and m["episode"] == resume_at]
+    again = [m for t, m in obs.timed("follower_state") if t > t_leader and m["episode"] == resume_at]
+    # z at tick 0 is the start against the leader's, before any action (the states published are after it)
+    pose = lambda ms: sorted((m["follower"], m["z1"], m["z2"], m["z3"]) for m in ms if m["tick"] == 0)  # noqa: E731
+    assert len(pose(first_fly)) == 2 and pose(again) == pose(first_fly)
     # the dead follower left the wait set within its tick: no tick ever waited for the deadline,
     # and the ticks around its death follow each other closely
     statuses = obs.of("status", role="leader")
