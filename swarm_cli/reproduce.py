@@ -63,6 +63,16 @@ QUICK = Scale(followers=5_000, planners=(5_000, 20_000), episodes=40, qdp_backup
 ALPHAS = ("0.1", "0.8", "var")
 
 
+def _config_differences(meta: dict[str, Any], model: Model, cfg: LearnerConfig) -> str:
+    """What differs between a saved run's configuration and the one asked for ('' if nothing),
+    so that a rerun reuses a finished run only when it is the same run."""
+    saved = meta.get("learner", {})
+    diffs = [f"{k} {saved.get(k)!r} ≠ {v!r}" for k, v in cfg.to_dict().items() if saved.get(k) != v]
+    if meta.get("model", {}).get("name") != model.name:
+        diffs.append(f"model {meta.get('model', {}).get('name')!r} ≠ {model.name!r}")
+    return ", ".join(diffs)
+
+
 def run_specs(scale: Scale, seed: int, episodes: int | None = None) -> list[LearnerConfig]:
     ep = episodes or scale.episodes
     specs = [LearnerConfig(algorithm="q", alpha=a, followers=scale.followers, episodes=ep, seed=seed)
@@ -162,8 +172,11 @@ def reproduce(exp: str, out_root: Path, quick: bool, seed: int, progress: Callab
         label = _label(cfg, scale)
         if path.exists():
             q, meta = load_q(path)
+            differs = _config_differences(meta, model, cfg)
             if meta.get("interrupted"):
                 progress(f"[{exp}] {label}: {path} is an interrupted run; retraining it")
+            elif differs:
+                progress(f"[{exp}] {label}: {path} was trained with other settings ({differs}); retraining it")
             else:
                 progress(f"[{exp}] {label}: reusing {path}")
                 results[label] = {"q": q, "meta": meta}

@@ -58,3 +58,16 @@ def test_a_rerun_reuses_finished_runs_and_exp2_exp3_follow(out):
 def test_exp2_needs_exp1(tmp_path):
     r = _swarm("reproduce", "exp2", "--quick", "--out", str(tmp_path / "empty"))
     assert r.returncode != 0 and "run `swarm reproduce exp1" in r.stderr
+
+
+def test_a_rerun_reuses_a_run_only_if_its_settings_match():
+    from swarm.params import M1, M2
+    from swarm.trainer import LearnerConfig
+    from swarm_cli.reproduce import _config_differences
+
+    cfg = LearnerConfig(alpha="0.1", followers=50_000, episodes=1000)
+    meta = {"learner": cfg.to_dict(), "model": M1.to_dict()}
+    assert _config_differences(json.loads(json.dumps(meta)), M1, cfg) == ""
+    short = {"learner": cfg.with_(episodes=300).to_dict(), "model": M1.to_dict()}
+    assert "episodes 300 ≠ 1000" in _config_differences(short, M1, cfg)
+    assert "model 'M1' ≠ 'M2'" in _config_differences(meta, M2, cfg)
