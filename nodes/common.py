@@ -1,5 +1,7 @@
 """What every node shares: its command-line options, its Zenoh session, its liveliness
-token, its status messages, validated subscriptions, and a clean stop on SIGTERM/SIGINT."""
+token, its status messages, validated subscriptions with the faults of their links (the
+receiving side of every link, ``shared.faults.ReceivingLinks``) and the links' counters, and
+a clean stop on SIGTERM/SIGINT."""
 
 from __future__ import annotations
 
@@ -16,13 +18,19 @@ from typing import Any
 
 import zenoh
 
+from shared.faults import FaultConfig, ReceivingLinks, load_config
 from shared.keys import Keys, check_node, check_run
-from shared.messages import MessageError, decode, encode
+from shared.messages import LINKS_PER_MESSAGE, MessageError, decode, encode
 from shared.session import open_session, spec_from
 
 PUB_QOS = {"congestion_control": zenoh.CongestionControl.BLOCK}
 """Publishers block rather than drop when a subscriber falls behind: the emulated links are
 lossless unless faults are injected on purpose (Zenoh's default drops under congestion)."""
+LINKS_PERIOD = 1.0
+"""Seconds between two publications of a node's link counters (and one more at the end)."""
+LEADER_GRACE = float(os.environ.get("FLOCK_LEADER_GRACE", "3.0"))
+"""A node whose clock link is faulted (so that the leader's 'done' may never arrive) stops
+once the leader has been gone this long [s]."""
 
 
 def add_common(p: argparse.ArgumentParser, role: str) -> None:
@@ -34,7 +42,20 @@ def add_common(p: argparse.ArgumentParser, role: str) -> None:
     p.add_argument("--zenoh-connect", default=None,
                    help="Comma-separated endpoints to connect to; env FLOCK_ZENOH_CONNECT.")
     p.add_argument("--zenoh-config", default=None,
-                   help="A Zenoh config file, used unchanged (TLS, authentication, ...); env FLOCK_ZENOH_CONFIG.")
+                   help="A Zenoh config file, used unchanged (TLS, authentication, ...) but for a mode or endpoints "
+                        "given as well; env FLOCK_ZENOH_CONFIG.")
+    p.add_argument("--faults", default=None,
+                   help="Faults injected where this node receives (TOML file or inline TOML, see shared/faults.py; "
+                        "default: env FLOCK_FAULTS). The recorder is never faulted.")
+
+
+def load_faults(source: str | None) -> FaultConfig:
+    """The fault configuration of ``--faults`` (or ``FLOCK_FAULTS``); a bad one ends the
+    process with a clear message before anything starts."""
+    try:
+        return load_config(source)
+    except (ValueError, OSError) as exc:
+        raise SystemExit(f"bad fault configuration: {exc}") from None
 
 
 def add_model_args(p: argparse.ArgumentParser) -> None:
@@ -52,6 +73,7 @@ class Node:
         self.run = check_run(args.run)
         self.name = check_node(args.node or f"{role}-{os.getpid()}")
         self.keys = Keys(self.run)
+        self.faults = load_faults(getattr(args, "faults", None))
         spec = spec_from(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect, args.zenoh_config)
         self.session = open_session(spec)
         self.token = None
@@ -63,6 +85,16 @@ class Node:
         self._subs: list = []
         self._pubs: dict[str, Any] = {}
         self._status_pub = self.session.declare_publisher(self.keys.status(self.name), **PUB_QOS)
+        self.links = ReceivingLinks(self.faults, self.name, role, self.keys.base, self.inbox.put)
+        """The receiving end of every link of this node (faults and counters)."""
+        self._links_pub = self.session.declare_publisher(self.keys.links(self.name), **PUB_QOS)
+        self._leader_gone_since: float | None = None
+        if role not in ("leader", "follower") and self.faults.delays_in_ticks:
+            # links in ticks need the leader's tick: its broadcasts, seen here but not delivered
+            self._subs.append(self.session.declare_subscriber(self.keys.leader_state, self._on_tick))
+        if role != "leader" and self.links.rule_of(self.keys.clock) is not None:
+            self._watch_leader()
+        self.links.start(LINKS_PERIOD, self.publish_links)
         for sig in (signal.SIGTERM, signal.SIGINT):
             try:
                 signal.signal(sig, lambda *_: self.stop.set())
@@ -86,6 +118,16 @@ class Node:
     def put(self, key: str, schema: str, **fields: Any) -> None:
         self.publisher(key).put(encode(schema, self.run, **fields))
         self.counters[f"sent_{schema}"] += 1
+        if schema == "leader_state":  # the leader's own tick is the time of its links in ticks
+            self.links.advance_tick(fields["episode"], fields["tick"])
+
+    def publish_links(self, final: bool = False) -> None:
+        """Publish the counters of every receiving link (key ``flock/<run>/links/<node>``)."""
+        rows = self.links.snapshot()
+        for i in range(0, len(rows), LINKS_PER_MESSAGE):
+            self._links_pub.put(encode("link_counts", self.run, node=self.name, role=self.role,
+                                       seed=self.faults.seed, final=final, time=time.time(),
+                                       links=rows[i:i + LINKS_PER_MESSAGE]))
 
     def status(self, state: str) -> None:
         counters = {k: float(v) for k, v in self.counters.items()}
@@ -94,22 +136,61 @@ class Node:
                                     state=state, counters=counters, time=time.time()))
 
     # --- receiving --------------------------------------------------------------------
-    def subscribe(self, key: str, schema: str, tag: str | None = None) -> None:
-        """Validated messages of ``key`` land in :attr:`inbox` as (tag, message, key)."""
+    def _decode(self, sample, schema: str) -> dict | None:
+        try:
+            return decode(sample.payload.to_bytes(), schema, self.run)
+        except MessageError as exc:
+            self.rejected[schema] += 1
+            if not self._first_reject_logged:
+                self._first_reject_logged = True
+                print(f"[{self.name}] rejected a {schema} message on {sample.key_expr}: {exc}", file=sys.stderr)
+            return None
+
+    def subscribe(self, key: str, schema: str, tag: str | None = None, faults: bool = True) -> None:
+        """Validated messages of ``key`` land in :attr:`inbox` as (tag, message, key), through the
+        receiving end of their link (:attr:`links`): each concrete key received is one link,
+        faulted as the configuration says. ``faults=False``: straight to the inbox, for a link
+        the node drives itself (:meth:`ReceivingLinks.manual`)."""
         tag = tag or schema
 
         def cb(sample) -> None:
-            try:
-                msg = decode(sample.payload.to_bytes(), schema, self.run)
-            except MessageError as exc:
-                self.rejected[schema] += 1
-                if not self._first_reject_logged:
-                    self._first_reject_logged = True
-                    print(f"[{self.name}] rejected a {schema} message on {sample.key_expr}: {exc}", file=sys.stderr)
+            msg = self._decode(sample, schema)
+            if msg is None:
                 return
-            self.inbox.put((tag, msg, str(sample.key_expr)))
+            k = str(sample.key_expr)
+            if schema == "leader_state":  # the leader's tick, as this node sees it
+                self.links.advance_tick(msg["episode"], msg["tick"])
+            if faults:
+                self.links.offer(k, msg, (tag, msg, k))
+            else:
+                self.inbox.put((tag, msg, k))
 
         self._subs.append(self.session.declare_subscriber(key, cb))
+
+    def _on_tick(self, sample) -> None:
+        msg = self._decode(sample, "leader_state")
+        if msg is not None:
+            self.links.advance_tick(msg["episode"], msg["tick"])
+
+    def _watch_leader(self) -> None:
+        """With the clock link faulted, the leader's 'done' may be lost: note when the leader
+        leaves (its liveliness token, never faulted) so that :meth:`get` can stop the node."""
+        alive: set[str] = set()
+        lock = threading.Lock()
+
+        def cb(sample) -> None:
+            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            with lock:
+                if str(sample.kind).endswith("PUT"):
+                    alive.add(name)
+                    self._leader_gone_since = None
+                else:
+                    alive.discard(name)
+                    if not alive:
+                        self._leader_gone_since = time.monotonic()
+
+        self._subs.append(self.session.liveliness().declare_subscriber(self.keys.alive_role("leader"), cb,
+                                                                       history=True))
 
     def watch_alive(self, role: str) -> set[str]:
         """A live set of the names of nodes of ``role``, kept by liveliness."""
@@ -130,15 +211,27 @@ class Node:
         return alive
 
     def get(self, timeout: float) -> tuple[str, dict, str] | None:
+        gone = self._leader_gone_since
+        if gone is not None and time.monotonic() - gone > LEADER_GRACE and not self.stop.is_set():
+            print(f"[{self.name}] the leader has been gone {LEADER_GRACE:g} s and the clock link is faulted (its "
+                  "'done' may have been lost): stopping", file=sys.stderr)
+            self.counters["stopped_leader_gone"] = 1
+            self.stop.set()
         try:
             return self.inbox.get(timeout=timeout)
         except queue.Empty:
             return None
 
     def close(self, summary: dict[str, Any] | None = None) -> None:
-        self.status("stopped")
         for s in self._subs:
             s.undeclare()
+        self._subs.clear()
+        self.links.stop()
+        try:
+            self.publish_links(final=True)
+        except Exception as exc:  # never lose the summary over the counters
+            print(f"[{self.name}] publishing the link counters failed: {exc!r}", file=sys.stderr)
+        self.status("stopped")
         if self.token is not None:
             self.token.undeclare()
         self.session.close()

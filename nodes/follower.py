@@ -31,9 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--alpha", default="var", help="Learning rate: a number in (0, 1] or 'var' (3.18).")
     p.add_argument("--epsilon", type=float, default=0.1, help="ε of ε-greedy.")
     p.add_argument("--attach-timeout", type=float, default=30.0, help="Longest wait for the table to appear [s].")
-    p.add_argument("--faults", default=None,
-                   help="Fault configuration (TOML file or inline TOML; default: env FLOCK_FAULTS). Faults on the "
-                        "leader's state key delay or drop its content; the tick itself still arrives.")
+    # --faults (add_common): faults on the leader's state key delay or drop its content, but the
+    # tick itself still arrives, so lockstep never waits for a lost broadcast
     p.add_argument("--staleness", choices=["hold", "dead-reckon"], default="hold",
                    help="What to believe about the leader when its newest broadcast is old.")
 
@@ -61,20 +60,18 @@ def run_from_args(args: argparse.Namespace) -> int:
     model = model_by_name(args.model)
     cfg = LearnerConfig(algorithm="q", alpha=args.alpha, epsilon=args.epsilon, followers=args.count,
                         episodes=args.episodes, steps=args.steps, seed=args.seed)
-    node = Node(args, "follower")
+    node = Node(args, "follower")  # checks --faults before anything starts
     table = attach_table(args.table, args.run, args.attach_timeout)
     tr = Trainer(model, cfg, q=table.q)
     batch = FollowerBatch(tr, np.arange(args.first_id, args.first_id + args.count), table.flat)
-    from shared.faults import load_config
     from swarm.staleness import dead_reckon, nominal_rows
 
-    try:
-        link = load_config(args.faults).link(node.keys.leader_state)
-    except ValueError as exc:
-        raise SystemExit(f"bad fault configuration: {exc}") from None
+    # The leader's broadcast: every tick is acted on, but its content goes through this link
+    # (clean unless a rule matches), driven here rather than in Node.subscribe
+    link = node.links.manual(node.keys.leader_state)
     rows = nominal_rows(tr.bank.tan_integral)
     newest: dict | None = None
-    node.subscribe(node.keys.leader_state, "leader_state")
+    node.subscribe(node.keys.leader_state, "leader_state", faults=False)
     node.subscribe(node.keys.clock, "clock")
     state_key = node.keys.follower_state(node.name)
     trans_key = node.keys.follower_transition(node.name)
@@ -97,16 +94,15 @@ def run_from_args(args: argparse.Namespace) -> int:
                 continue  # joined mid-episode: wait for the next episode's first tick
             batch.begin(e, msg["x"], msg["y"], msg["psi"])
             newest = msg  # the start is known exactly
-        elif link is None:
-            newest = msg
         else:
-            now = float(k) if link.faults.unit == "ticks" else time.time() * 1000.0
-            link.send(msg, now)
-            for m in link.due(now):
-                if m["episode"] == e and m["tick"] > newest["tick"]:
-                    newest = m
-            for c, v in link.counters.items():
-                node.counters[f"link_{c}"] = v
+            with node.links.lock:
+                now = float(k) if link.faults.unit == "ticks" else time.time() * 1000.0
+                link.send(msg, now)
+                for m in link.due(now):
+                    if m["episode"] == e and m["tick"] > newest["tick"]:
+                        newest = m
+                for c, v in link.counters.items():
+                    node.counters[f"link_{c}"] = v
         stale = k - newest["tick"]
         est = (newest["x"], newest["y"], newest["psi"], newest["roll"], newest["command"])
         if stale > 0 and args.staleness == "dead-reckon":
@@ -141,5 +137,5 @@ def run_from_args(args: argparse.Namespace) -> int:
     node.close({"node": node.name, "role": "follower", "ticks": ticks, "updates": updates,
                 "rejected": sum(node.rejected.values()),
                 "mean_staleness": node.counters["staleness_sum"] / max(1, ticks),
-                "link": dict(link.counters) if link is not None else None})
+                "link": {**link.counters, "pending": link.pending}})
     return 0

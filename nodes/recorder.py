@@ -134,6 +134,10 @@ class Recorder:
         self.error: str | None = None
         self.done_at: float | None = None
         """time.monotonic() when a ``clock`` message with phase ``done`` was written."""
+        self.alive: set[str] = set()
+        """Liveliness tokens of the run present now (as written)."""
+        self.last_leave: float | None = None
+        """time.monotonic() when a token last disappeared."""
         self._queue: queue.Queue = queue.Queue(maxsize=QUEUE_MAX)
         self._lock = threading.Lock()
         self._schemas: dict[str, int] = {}
@@ -295,6 +299,12 @@ class Recorder:
             cid = self._channel(self.liveliness_topic, "liveliness", LIVELINESS_SCHEMA, {"kind": "liveliness"})
             self._write(cid, self.liveliness_topic, t, data)
             self.liveliness += 1
+            with self._lock:
+                if payload == "put":
+                    self.alive.add(key)
+                else:
+                    self.alive.discard(key)
+                    self.last_leave = time.monotonic()
             return
         if tag == "delete":
             self._reject("delete", key, "a zenoh DELETE sample carries no message")
@@ -319,6 +329,14 @@ class Recorder:
     def done_for(self, seconds: float) -> bool:
         """True once a ``done`` clock message was written at least ``seconds`` ago."""
         return self.done_at is not None and time.monotonic() - self.done_at >= seconds
+
+    def others_left(self, own: str | None = None, quiet: float = 0.3) -> bool:
+        """True when no token but ``own`` is alive, and none has left in the last ``quiet``
+        seconds (what a node publishes as it leaves may arrive just after its token goes)."""
+        with self._lock:
+            others = self.alive - {own}
+            last = self.last_leave
+        return not others and (last is None or time.monotonic() - last >= quiet)
 
     def counters(self) -> dict[str, float]:
         """Numeric counters for the status message."""
@@ -348,11 +366,14 @@ def _status(pub: Any, run: str, node: str, state: str, rec: Recorder) -> None:
 
 
 def run(run_id: str, out: str | Path, session: Any, *, node: str = "recorder", duration: float | None = None,
-        stop: threading.Event | None = None, linger: float = 0.5, status_period: float = 1.0,
+        stop: threading.Event | None = None, linger: float = 0.5, wait_nodes: float = 10.0,
+        status_period: float = 1.0,
         chunk_size: int = CHUNK_SIZE, flush_interval: float | None = 1.0, compression: str = "zstd",
         overwrite: bool = True, log: IO[str] | None = None) -> dict[str, Any]:
     """Record until ``stop`` is set, ``duration`` seconds have passed, or ``linger`` seconds after
-    a ``clock`` message with phase ``done``; meanwhile hold the liveliness token
+    a ``clock`` message with phase ``done`` once every other node of the run has left (their
+    last messages, such as their final link counters, are then in), but no more than
+    ``wait_nodes`` seconds longer; meanwhile hold the liveliness token
     ``Keys(run).alive("recorder", node)`` and publish a status message every ``status_period``
     seconds. Returns :meth:`Recorder.summary`. The session stays open (the caller owns it)."""
     keys = Keys(check_run(run_id))
@@ -375,7 +396,8 @@ def run(run_id: str, out: str | Path, session: Any, *, node: str = "recorder", d
                 next_status = now + status_period
             if duration is not None and now - t0 >= duration:
                 break
-            if rec.done_for(linger):
+            if rec.done_for(linger) and (rec.others_left(keys.alive("recorder", node))
+                                         or rec.done_for(linger + wait_nodes)):
                 break
             stop.wait(0.05)
         _status(status_pub, run_id, node, "stopping", rec)
@@ -401,6 +423,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=None,
                    help="Stop after this many seconds (default: at the clock's 'done', or on SIGTERM/SIGINT).")
     p.add_argument("--linger", type=float, default=0.5, help="Seconds to keep recording after the clock's 'done'.")
+    p.add_argument("--wait-nodes", type=float, default=10.0,
+                   help="After the clock's 'done', wait until every other node has left, at most this much longer [s].")
     p.add_argument("--chunk-size", type=int, default=CHUNK_SIZE, help="Bytes per MCAP chunk (what a crash can lose).")
     p.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd", help="Chunk compression.")
 
@@ -415,6 +439,12 @@ def run_from_args(args: argparse.Namespace) -> int:
         if out.exists() and not args.force:
             raise FileExistsError(f"{out} exists (pass --force to replace it)")
         spec = spec_from(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect, args.zenoh_config)
+        from shared.faults import load_config
+
+        try:
+            load_config(args.faults)  # checked like every node's, but the recorder is never faulted
+        except (ValueError, OSError) as exc:
+            raise ValueError(f"bad fault configuration: {exc}") from None
     except (ValueError, FileExistsError) as exc:
         print(f"recorder: {exc}", file=sys.stderr)
         return 2
@@ -427,7 +457,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     session = open_session(spec)
     try:
         summary = run(run_id, out, session, node=node, duration=args.duration, stop=stop, linger=args.linger,
-                      chunk_size=args.chunk_size, compression=args.compression, overwrite=True)
+                      wait_nodes=args.wait_nodes, chunk_size=args.chunk_size, compression=args.compression,
+                      overwrite=True)
     finally:
         session.close()
     print(json.dumps({k: summary[k] for k in ("path", "messages", "rejected", "topics", "rejected_by")}), flush=True)

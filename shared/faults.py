@@ -27,9 +27,14 @@ from __future__ import annotations
 import fnmatch
 import heapq
 import os
+import re
+import sys
+import threading
+import time
 import tomllib
 import zlib
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -37,9 +42,21 @@ from typing import Any
 import numpy as np
 
 UNITS = ("ticks", "ms")
-ROLE_PAIRS = {"leader->follower": "flock/*/leader/state", "follower->leader": "flock/*/follower/*/ack",
-              "follower->planner": "flock/*/follower/*/transition", "leader->planner": "flock/*/leader/transition",
-              "leader->all": "flock/*/clock"}
+ROLE_PAIRS: dict[str, tuple[str, str | None]] = {
+    "leader->follower": ("flock/*/leader/state", "follower"),
+    "follower->leader": ("flock/*/follower/*/ack", "leader"),
+    "follower->planner": ("flock/*/follower/*/transition", "planner"),
+    "leader->planner": ("flock/*/leader/transition", "planner"),
+    "evaluator->leader": ("flock/*/eval/gamma", "leader"),
+    "planner->leader": ("flock/*/status/*", "leader"),
+    "leader->all": ("flock/*/clock", None),
+}
+"""Role pairs: sender -> receiver, as (key expression, receiving role; None: every receiver).
+``planner->leader`` is the status stream the leader reads for ``--plan-barrier``."""
+RECEIVER_ROLES = ("leader", "follower", "planner", "evaluator")
+COUNTERS = ("offered", "dropped", "delivered", "duplicated", "reordered", "delayed")
+"""What each link counts: messages offered to it (received from Zenoh), dropped, delivered to
+the node (duplicates included), duplicated, held back to be overtaken, and delivered late."""
 
 
 @dataclass(frozen=True)
@@ -75,6 +92,11 @@ class LinkFaults:
             raise ValueError("give either Bernoulli 'loss' or Gilbert–Elliott 'p_gb', not both")
 
     @property
+    def delays(self) -> bool:
+        """Whether a message can be delivered later than it is offered."""
+        return bool(self.latency or self.jitter or self.reorder or self.duplicate)
+
+    @property
     def mean_loss(self) -> float:
         """Long-run loss rate: Bernoulli ``loss``, or the Gilbert–Elliott stationary mixture."""
         if self.p_gb == 0:
@@ -93,6 +115,8 @@ class FaultyLink:
     counters: Counter = field(default_factory=Counter)
 
     def __post_init__(self) -> None:
+        for c in COUNTERS:  # every counter exists from the start (a reader never sees the dict grow)
+            self.counters.setdefault(c, 0)
         self._rng = np.random.default_rng(np.random.SeedSequence([self.seed, zlib.crc32(self.name.encode())]))
         self._bad = False
         self._queue: list[tuple[float, int, Any]] = []
@@ -112,12 +136,14 @@ class FaultyLink:
         f = self.faults
         self.counters["offered"] += 1
         if self._lost():
-            self.counters["lost"] += 1
+            self.counters["dropped"] += 1
             return
         delay = f.latency + (self._rng.random() * f.jitter if f.jitter else 0.0)
         if f.reorder and self._rng.random() < f.reorder:
             delay += 1.0
             self.counters["reordered"] += 1
+        if delay > 0:
+            self.counters["delayed"] += 1
         self._push(now + delay, msg)
         if f.duplicate and self._rng.random() < f.duplicate:
             self.counters["duplicated"] += 1
@@ -139,14 +165,29 @@ class FaultyLink:
     def pending(self) -> int:
         return len(self._queue)
 
+    @property
+    def next_due(self) -> float | None:
+        """The delivery time of the earliest message in flight (None: nothing in flight)."""
+        return self._queue[0][0] if self._queue else None
+
 
 @dataclass(frozen=True)
 class FaultRule:
     pattern: str
     faults: LinkFaults
+    receiver: str | None = None
+    """Only at receiving nodes of this role, or whose name matches this glob (None: at every receiver)."""
+    label: str = ""
+    """The rule as written (``leader->follower`` or the key expression), for reports."""
 
-    def matches(self, key: str) -> bool:
-        return key_matches(self.pattern, key)
+    def matches(self, key: str, role: str | None = None, node: str | None = None) -> bool:
+        """Whether the rule applies to ``key`` at a receiver of ``role`` named ``node`` (a receiver
+        given as neither: only the key is checked)."""
+        if not key_matches(self.pattern, key):
+            return False
+        if self.receiver is None or (role is None and node is None):
+            return True
+        return self.receiver == role or (node is not None and fnmatch.fnmatchcase(node, self.receiver))
 
 
 def key_matches(pattern: str, key: str) -> bool:
@@ -163,36 +204,71 @@ def key_matches(pattern: str, key: str) -> bool:
     return rec(0, 0)
 
 
+def _intersects(p: list[str], t: list[str | None], i: int = 0, j: int = 0) -> bool:
+    """Whether pattern segments ``p`` can match a key of template ``t`` (None: any one segment)."""
+    if i == len(p):
+        return j == len(t)
+    if p[i] == "**":
+        return any(_intersects(p, t, i + 1, jj) for jj in range(j, len(t) + 1))
+    if j == len(t):
+        return False
+    return (t[j] is None or fnmatch.fnmatchcase(t[j], p[i])) and _intersects(p, t, i + 1, j + 1)
+
+
+def matches_some_message_key(pattern: str) -> bool:
+    """Whether a key expression can match the key of some message of some run (``shared.keys``)."""
+    from .keys import DATA_KEYS, ROOT
+
+    segs = pattern.split("/")
+    return any(_intersects(segs, [ROOT, None, *(None if x == "*" else x for x in rel.split("/"))])
+               for rel in DATA_KEYS)
+
+
 @dataclass(frozen=True)
 class FaultConfig:
     seed: int = 0
     rules: tuple[FaultRule, ...] = ()
 
-    def for_key(self, key: str) -> LinkFaults | None:
-        """The faults of the first rule that matches ``key`` (None: a clean link)."""
+    def rule_for(self, key: str, role: str | None = None, node: str | None = None) -> FaultRule | None:
+        """The first rule that applies to ``key`` at this receiver (None: a clean link)."""
         for r in self.rules:
-            if r.matches(key):
-                return r.faults
+            if r.matches(key, role, node):
+                return r
         return None
 
-    def link(self, key: str) -> FaultyLink | None:
-        f = self.for_key(key)
+    def for_key(self, key: str, role: str | None = None, node: str | None = None) -> LinkFaults | None:
+        """The faults of the first rule that matches ``key`` (None: a clean link)."""
+        r = self.rule_for(key, role, node)
+        return None if r is None else r.faults
+
+    def link(self, key: str, role: str | None = None, node: str | None = None) -> FaultyLink | None:
+        f = self.for_key(key, role, node)
         return None if f is None else FaultyLink(key, f, self.seed)
+
+    @property
+    def delays_in_ticks(self) -> bool:
+        """Some rule can hold a message back for ticks (then a receiver needs the leader's tick)."""
+        return any(r.faults.unit == "ticks" and r.faults.delays for r in self.rules)
 
 
 _FAULT_FIELDS = {f.name for f in fields(LinkFaults)}
+_RECEIVER_GLOB = re.compile(r"[A-Za-z0-9_.*?\[\]!-]{1,64}")
 
 
 def parse_config(data: dict[str, Any]) -> FaultConfig:
-    """Validate a parsed TOML document: ``seed`` and ``[[link]]`` tables with ``key`` or ``link``."""
+    """Validate a parsed TOML document: ``seed`` and ``[[link]]`` tables with ``key`` or ``link``,
+    optionally ``receiver``, and the settings of :class:`LinkFaults`."""
     unknown = set(data) - {"seed", "link"}
     if unknown:
         raise ValueError(f"unknown fault settings {sorted(unknown)}; expected 'seed' and [[link]] tables")
     seed = data.get("seed", 0)
-    if not (isinstance(seed, int) and seed >= 0):
+    if not (isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0):
         raise ValueError(f"seed must be an int >= 0, got {seed!r}")
+    links = data.get("link", [])
+    if not isinstance(links, list):
+        raise ValueError("'link' must be an array of tables: write [[link]], not [link]")
     rules = []
-    for i, t in enumerate(data.get("link", [])):
+    for i, t in enumerate(links):
         if not isinstance(t, dict):
             raise ValueError(f"[[link]] #{i} is not a table")
         t = dict(t)
@@ -200,14 +276,37 @@ def parse_config(data: dict[str, Any]) -> FaultConfig:
         if len(where) != 1:
             raise ValueError(f"[[link]] #{i} needs exactly one of 'key' (a key expression) or 'link' (a role pair)")
         sel = t.pop(where[0])
+        receiver = t.pop("receiver", None)
+        if receiver is not None and not (isinstance(receiver, str) and _RECEIVER_GLOB.fullmatch(receiver)):
+            raise ValueError(f"[[link]] #{i}: receiver must be a role ({', '.join(RECEIVER_ROLES)}) or a glob of "
+                             f"node names, got {receiver!r}")
+        if receiver in ("recorder", "router", "launcher"):
+            raise ValueError(f"[[link]] #{i}: the {receiver} is never faulted (the recorder records what was sent)")
         if where[0] == "link":
             if sel not in ROLE_PAIRS:
                 raise ValueError(f"[[link]] #{i}: unknown role pair {sel!r}; choose one of {sorted(ROLE_PAIRS)}")
-            sel = ROLE_PAIRS[sel]
+            pattern, pair_receiver = ROLE_PAIRS[sel]
+            if receiver is not None and pair_receiver is not None:
+                raise ValueError(f"[[link]] #{i}: the role pair {sel!r} names its receiver; 'receiver' goes with "
+                                 "'key' or with a '...->all' pair")
+            receiver = receiver if receiver is not None else pair_receiver
+        else:
+            pattern = sel
+            if not (isinstance(pattern, str) and pattern and all(pattern.split("/"))):
+                raise ValueError(f"[[link]] #{i}: key {pattern!r} is not a key expression (segments separated by "
+                                 "'/', none empty)")
         bad = set(t) - _FAULT_FIELDS
         if bad:
-            raise ValueError(f"[[link]] #{i}: unknown settings {sorted(bad)}; known: {sorted(_FAULT_FIELDS)}")
-        rules.append(FaultRule(sel, LinkFaults(**t)))
+            raise ValueError(f"[[link]] #{i}: unknown settings {sorted(bad)}; known: {sorted(_FAULT_FIELDS)}, "
+                             "receiver")
+        faults = LinkFaults(**t)
+        if not matches_some_message_key(pattern):
+            from .keys import DATA_KEYS
+
+            raise ValueError(f"[[link]] #{i}: key {pattern!r} matches no message key of a swarm; keys are "
+                             f"flock/<run>/ followed by one of {', '.join(DATA_KEYS)} (liveliness tokens are never "
+                             "faulted)")
+        rules.append(FaultRule(pattern, faults, receiver, sel))
     return FaultConfig(seed=seed, rules=tuple(rules))
 
 
@@ -216,10 +315,205 @@ def load_config(source: str | Path | None = None) -> FaultConfig:
     src = source if source is not None else os.environ.get("FLOCK_FAULTS", "")
     if not src:
         return FaultConfig()
-    path = Path(str(src))
-    text = path.read_text() if ("\n" not in str(src) and path.is_file()) else str(src)
+    text = str(src)
+    path = Path(text)
+    if "\n" not in text and path.is_file():
+        text = path.read_text()
+    elif "\n" not in text and "=" not in text and "[" not in text:
+        raise ValueError(f"fault configuration file not found: {text}")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"fault configuration is not valid TOML: {exc}") from None
     return parse_config(data)
+
+
+# --- the receiving side of a node's links -------------------------------------------------
+@dataclass
+class _Rx:
+    key: str
+    rule: FaultRule | None
+    link: FaultyLink
+    manual: bool = False
+    seen: dict[int, set] = field(default_factory=dict)
+    last: dict[tuple, tuple] = field(default_factory=dict)
+    seen_duplicates: int = 0
+    seen_out_of_order: int = 0
+
+
+class ReceivingLinks:
+    """The receiving ends of every link of one node, with their faults and counters.
+
+    A link is one key as received by one node (``flock/r/follower/f0/ack`` at the leader). The
+    first message of a key creates its link: the first rule of the configuration that matches
+    the key and this receiver gives its faults, none a clean link (counted, never touched). The
+    draws of a link are seeded by (seed, key without the run segment, receiver), so the same
+    configuration gives the same faults in every run and independent faults at each receiver.
+
+    Offered messages are delivered (``deliver(item)``) at once, later, twice or never. Latency
+    in ticks counts the leader's ticks as this node sees them (:meth:`advance_tick`: the
+    leader's own broadcasts at the leader, their arrival elsewhere); latency in milliseconds is
+    served by a delivery thread (:meth:`start`), which also calls ``on_period`` periodically
+    (to publish the counters). What a link delivers is also checked for duplicate and
+    out-of-order (episode, tick) identities: the observed counts. All methods are thread-safe
+    (Zenoh callbacks run on Zenoh's threads).
+    """
+
+    def __init__(self, config: FaultConfig, node: str, role: str, base: str, deliver: Callable[[Any], None]):
+        self.config = config
+        self.node = node
+        self.role = role
+        self.base = base.rstrip("/") + "/"
+        self._deliver = deliver
+        self.lock = threading.RLock()
+        self._wake = threading.Condition(self.lock)
+        self._links: dict[str, _Rx] = {}
+        self.tick = 0
+        """Leader ticks seen so far: the time of links whose unit is ticks."""
+        self._last_tick: tuple[int, int] | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def relative(self, key: str) -> str:
+        return key[len(self.base):] if key.startswith(self.base) else key
+
+    def rule_of(self, key: str) -> FaultRule | None:
+        return self.config.rule_for(key, self.role, self.node)
+
+    def _rx(self, key: str) -> _Rx:
+        rx = self._links.get(key)
+        if rx is None:
+            rule = self.rule_of(key)
+            link = FaultyLink(f"{self.relative(key)}@{self.node}", rule.faults if rule else LinkFaults(),
+                              self.config.seed)
+            rx = self._links[key] = _Rx(key, rule, link)
+        return rx
+
+    def manual(self, key: str) -> FaultyLink:
+        """A link the node drives itself with ``send``/``due`` under :attr:`lock` (the follower's
+        view of the leader's broadcast, whose tick always arrives); it is counted and reported."""
+        with self.lock:
+            rx = self._rx(key)
+            rx.manual = True
+            return rx.link
+
+    def _now(self, rx: _Rx) -> float:
+        return float(self.tick) if rx.link.faults.unit == "ticks" else time.monotonic() * 1000.0
+
+    def offer(self, key: str, msg: Any, item: Any) -> None:
+        """One message received on ``key`` (``msg`` decoded, ``item`` what to deliver)."""
+        with self.lock:
+            rx = self._rx(key)
+            if rx.rule is None:  # a clean link: straight through, counted
+                c = rx.link.counters
+                c["offered"] += 1
+                c["delivered"] += 1
+                self._observe(rx, msg)
+                self._deliver(item)
+                return
+            now = self._now(rx)
+            rx.link.send((msg, item), now)
+            self._release(rx, now)
+            if rx.link.pending and rx.link.faults.unit == "ms":
+                self._wake.notify()
+
+    def _release(self, rx: _Rx, now: float) -> None:
+        for msg, item in rx.link.due(now):
+            self._observe(rx, msg)
+            self._deliver(item)
+
+    @staticmethod
+    def _observe(rx: _Rx, msg: Any) -> None:
+        if not isinstance(msg, dict) or not isinstance(msg.get("episode"), int):
+            return
+        e, t = msg["episode"], msg.get("tick")
+        ident = (e, t, msg.get("phase"), msg.get("follower"), msg.get("agent"))
+        seen = rx.seen.setdefault(e, set())
+        if ident in seen:
+            rx.seen_duplicates += 1
+            return
+        seen.add(ident)
+        if len(rx.seen) > 2:  # identities of the last two episodes are enough to see duplicates
+            del rx.seen[min(rx.seen)]
+        if isinstance(t, int):
+            stream = (msg.get("follower"), msg.get("agent"))
+            last = rx.last.get(stream)
+            if last is not None and (e, t) < last:
+                rx.seen_out_of_order += 1
+            else:
+                rx.last[stream] = (e, t)
+
+    def advance_tick(self, episode: int, tick: int) -> bool:
+        """The leader's tick (episode, tick) happened; releases what links in ticks hold for it."""
+        with self.lock:
+            if self._last_tick is not None and (episode, tick) <= self._last_tick:
+                return False
+            self._last_tick = (episode, tick)
+            self.tick += 1
+            for rx in self._links.values():
+                if rx.rule is not None and not rx.manual and rx.link.faults.unit == "ticks" and rx.link.pending:
+                    self._release(rx, float(self.tick))
+            return True
+
+    def release_ms(self, now_ms: float | None = None) -> float | None:
+        """Deliver what links in milliseconds hold until ``now_ms`` (default: now); returns the
+        next delivery time (ms, ``time.monotonic`` scale) or None."""
+        with self.lock:
+            now = time.monotonic() * 1000.0 if now_ms is None else now_ms
+            nxt = None
+            for rx in self._links.values():
+                if rx.rule is None or rx.manual or rx.link.faults.unit != "ms":
+                    continue
+                if rx.link.pending:
+                    self._release(rx, now)
+                d = rx.link.next_due
+                if d is not None and (nxt is None or d < nxt):
+                    nxt = d
+            return nxt
+
+    def snapshot(self) -> list[dict[str, Any]]:
+        """The counters of every link, sorted by key (one consistent instant)."""
+        with self.lock:
+            rows = []
+            for key in sorted(self._links):
+                rx = self._links[key]
+                row = {"key": key, "rule": rx.rule.label if rx.rule else "", "unit": rx.link.faults.unit}
+                row.update({c: int(rx.link.counters[c]) for c in COUNTERS})
+                row.update(pending=rx.link.pending, seen_duplicates=rx.seen_duplicates,
+                           seen_out_of_order=rx.seen_out_of_order)
+                rows.append(row)
+            return rows
+
+    def start(self, period: float, on_period: Callable[[], None]) -> None:
+        """Start the delivery thread: it serves links in milliseconds, and calls ``on_period``
+        every ``period`` seconds (outside the lock)."""
+        if self._thread is not None:
+            return
+
+        def loop() -> None:
+            next_call = time.monotonic() + period
+            while not self._stop.is_set():
+                nxt = self.release_ms()
+                now = time.monotonic()
+                if now >= next_call:
+                    try:
+                        on_period()
+                    except Exception as exc:  # a closed session at shutdown: nothing to publish to
+                        print(f"[links {self.node}] {exc!r}", file=sys.stderr)
+                    next_call = now + period
+                wait = next_call - now
+                if nxt is not None:
+                    wait = min(wait, nxt / 1000.0 - now)
+                with self._wake:
+                    if not self._stop.is_set():
+                        self._wake.wait(timeout=max(0.0005, wait))
+
+        self._thread = threading.Thread(target=loop, name=f"links-{self.node}", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        with self._wake:
+            self._wake.notify_all()
+        if self._thread is not None:
+            self._thread.join(5.0)

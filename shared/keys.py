@@ -11,6 +11,7 @@ one network never mix; a subscriber to ``flock/<run>/**`` sees the whole run.
 | ``flock/<run>/follower/<node>/ack`` | ack | each follower node, every tick |
 | ``flock/<run>/eval/gamma`` | gamma | evaluator |
 | ``flock/<run>/status/<node>`` | status | every node |
+| ``flock/<run>/links/<node>`` | link_counts | every node: its receiving links' counters, every second and at the end |
 | ``flock/<run>/alive/<role>/<node>`` | (liveliness token) | every node |
 """
 
@@ -21,6 +22,9 @@ import re
 from .messages import NODE_PATTERN, RUN_PATTERN
 
 ROOT = "flock"
+DATA_KEYS = ("leader/state", "leader/transition", "clock", "follower/*/state", "follower/*/transition",
+             "follower/*/ack", "eval/gamma", "status/*", "links/*")
+"""The keys of the messages of a run, after ``flock/<run>/`` (``*``: a node name)."""
 
 
 def check_run(run: str) -> str:
@@ -82,6 +86,9 @@ class Keys:
     def status(self, node: str) -> str:
         return f"{self.base}/status/{check_node(node)}"
 
+    def links(self, node: str) -> str:
+        return f"{self.base}/links/{check_node(node)}"
+
     def alive(self, role: str, node: str) -> str:
         return f"{self.base}/alive/{role}/{check_node(node)}"
 
@@ -103,6 +110,8 @@ def schema_of(key: str) -> str:
         return {"state": "follower_state", "transition": "transition", "ack": "ack"}[rest[2]]
     if len(rest) == 2 and rest[0] == "status":
         return "status"
+    if len(rest) == 2 and rest[0] == "links":
+        return "link_counts"
     raise ValueError(f"key {key!r} carries no message schema")
 
 
@@ -110,7 +119,7 @@ def node_of(key: str) -> str:
     """The publishing node of a data key (``leader``, ``evaluator``, or the node segment)."""
     parts = key.split("/")
     rest = parts[2:]
-    if rest[0] in ("follower", "status"):
+    if rest[0] in ("follower", "status", "links"):
         return rest[1]
     if rest[0] in ("leader", "clock"):
         return "leader"

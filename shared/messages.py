@@ -59,6 +59,19 @@ ROLL = _int(0, 4)
 REL = _int(0, 2)
 COMMON = {"schema": {"type": "string"}, "v": _int(1, None), "run": {"type": "string", "pattern": RUN_PATTERN}}
 NODE = {"type": "string", "pattern": NODE_PATTERN}
+LINKS_PER_MESSAGE = 100
+"""Links per ``link_counts`` message (a node with more links publishes several)."""
+_LINK_COUNTS = ("offered", "dropped", "delivered", "duplicated", "reordered", "delayed", "pending",
+                "seen_duplicates", "seen_out_of_order")
+LINK_ROW: dict[str, Any] = {
+    "type": "object", "additionalProperties": False,
+    "properties": {"key": {"type": "string", "maxLength": 200}, "rule": {"type": "string", "maxLength": 200},
+                   "unit": {"type": "string", "enum": ["ticks", "ms"]}, **{c: _int() for c in _LINK_COUNTS}},
+    "required": ["key", "rule", "unit", *_LINK_COUNTS]}
+"""One link in a ``link_counts`` message: its key, the rule that faults it ("" for a clean link),
+the unit of its delays, what it injected (dropped, duplicated, reordered, delayed), what it
+delivered, what is still in flight (pending), and what the receiver observed in what was
+delivered (repeated and out-of-order (episode, tick) identities)."""
 
 
 def _schema(name: str, title: str, props: dict[str, Any]) -> dict[str, Any]:
@@ -87,6 +100,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "episodes": _int(), "steps": _int(1, None), "followers": _int()}),
     "gamma": _schema("gamma", "Γ_Ave and σ of the greedy policy at the start of an episode (4.1)", {
         "node": NODE, "episode": _int(), "gamma_ave": _num(0, None), "sigma": _num(0, None), "n": _int(1, None)}),
+    "link_counts": _schema("link_counts", "The counters of the links a node receives on: faults injected and "
+                           "what was observed (shared/faults.py)", {
+        "node": NODE, "role": {"type": "string", "enum": ["leader", "follower", "planner", "evaluator"]},
+        "seed": _int(), "final": {"type": "boolean"}, "time": _num(0, None),
+        "links": {"type": "array", "maxItems": LINKS_PER_MESSAGE, "items": LINK_ROW}}),
     "status": _schema("status", "A node's state and counters", {
         "node": NODE, "role": {"type": "string", "enum": ["leader", "follower", "planner", "evaluator", "recorder",
                                                           "router", "launcher"]},
@@ -118,9 +136,18 @@ def _check(value: Any, spec: dict[str, Any], path: str) -> None:
         if "pattern" in spec:
             if not _pattern(spec["pattern"]).fullmatch(value):
                 raise MessageError(f"{path}: {value!r} does not match {spec['pattern']}")
+        if "maxLength" in spec and len(value) > spec["maxLength"]:
+            raise MessageError(f"{path}: longer than {spec['maxLength']} characters")
     elif t == "boolean":
         if not isinstance(value, bool):
             raise MessageError(f"{path}: expected a boolean")
+    elif t == "array":
+        if not isinstance(value, list):
+            raise MessageError(f"{path}: expected an array")
+        if "maxItems" in spec and len(value) > spec["maxItems"]:
+            raise MessageError(f"{path}: more than {spec['maxItems']} items")
+        for i, v in enumerate(value):
+            _check(v, spec["items"], f"{path}[{i}]")
     elif t == "object":
         if not isinstance(value, dict):
             raise MessageError(f"{path}: expected an object")

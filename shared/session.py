@@ -6,7 +6,8 @@ Zenoh's own shared-memory transport off (it leaves files in /dev/shm). Mode, lis
 connect endpoints come from flags or the environment (``FLOCK_ZENOH_MODE``,
 ``FLOCK_ZENOH_LISTEN``, ``FLOCK_ZENOH_CONNECT``, comma-separated); a Zenoh configuration
 file (``--zenoh-config`` or ``FLOCK_ZENOH_CONFIG``) is passed through unchanged, e.g. to
-enable TLS or user/password authentication.
+enable TLS or user/password authentication; only a mode or endpoints given explicitly as
+well (flags or variables: ``swarm up`` gives each node its own) are set over it.
 
 Nodes are started as fresh processes (``subprocess``/spawn), never forked: a Zenoh
 session does not survive fork.
@@ -34,6 +35,9 @@ class SessionSpec:
     multicast: bool = False
     zenoh_shm: bool = False
     extra: dict = field(default_factory=dict)
+    override: tuple[str, ...] = ()
+    """With ``config_file``: which of ``mode``, ``listen``, ``connect`` to set over the file
+    (those given explicitly); everything else in the file is used as it is."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -54,16 +58,26 @@ def spec_from(mode: str | None = None, listen: str | None = None, connect: str |
     """Flags first, then the environment, then the defaults."""
     env = os.environ if env is None else env
     cfg = config_file or env.get("FLOCK_ZENOH_CONFIG")
-    return SessionSpec(mode=mode or env.get("FLOCK_ZENOH_MODE", "peer"),
-                       listen=_split(listen or env.get("FLOCK_ZENOH_LISTEN")) or ("tcp/127.0.0.1:0",),
-                       connect=_split(connect or env.get("FLOCK_ZENOH_CONNECT")),
-                       config_file=Path(cfg) if cfg else None)
+    mode = mode or env.get("FLOCK_ZENOH_MODE")
+    listen = _split(listen or env.get("FLOCK_ZENOH_LISTEN"))
+    connect = _split(connect or env.get("FLOCK_ZENOH_CONNECT"))
+    given = tuple(n for n, v in (("mode", mode), ("listen", listen), ("connect", connect)) if v)
+    return SessionSpec(mode=mode or "peer", listen=listen or ("tcp/127.0.0.1:0",), connect=connect,
+                       config_file=Path(cfg) if cfg else None, override=given if cfg else ())
 
 
 def build_config(spec: SessionSpec) -> zenoh.Config:
-    """The zenoh.Config of a spec. A config file is used as it is, untouched."""
+    """The zenoh.Config of a spec. A config file is used as it is, untouched, but for the mode
+    and endpoints named in ``spec.override``."""
     if spec.config_file is not None:
-        return zenoh.Config.from_file(str(spec.config_file))
+        c = zenoh.Config.from_file(str(spec.config_file))
+        if "mode" in spec.override:
+            c.insert_json5("mode", json.dumps(spec.mode))
+        if "listen" in spec.override:
+            c.insert_json5("listen/endpoints", json.dumps(list(spec.listen)))
+        if "connect" in spec.override:
+            c.insert_json5("connect/endpoints", json.dumps(list(spec.connect)))
+        return c
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(spec.mode))
     c.insert_json5("listen/endpoints", json.dumps(list(spec.listen)))
@@ -73,6 +87,23 @@ def build_config(spec: SessionSpec) -> zenoh.Config:
     for k, v in spec.extra.items():
         c.insert_json5(k, json.dumps(v))
     return c
+
+
+def config_protocol(path: str | Path) -> str:
+    """The protocol (``tcp``, ``tls``, ``quic``, ...) of the first listen endpoint of a Zenoh
+    config file, or of its first connect endpoint; ``tcp`` if it names none. Raises ValueError
+    for a file Zenoh cannot read."""
+    try:
+        c = zenoh.Config.from_file(str(path))
+    except Exception as exc:  # zenoh raises its own ZError
+        raise ValueError(f"zenoh cannot read the config file {path}: {exc}") from None
+    for section in ("listen/endpoints", "connect/endpoints"):
+        v = json.loads(c.get_json(section) or "null")
+        if isinstance(v, dict):  # per-mode endpoints: {"peer": [...], "router": [...]}
+            v = v.get("peer") or next((x for x in v.values() if x), [])
+        if v:
+            return str(v[0]).split("/", 1)[0]
+    return "tcp"
 
 
 def open_session(spec: SessionSpec) -> zenoh.Session:

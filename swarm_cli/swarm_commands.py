@@ -57,13 +57,20 @@ def node(role, node_args):
               show_default=True, help="Folder for the recording, logs and summary.")
 @click.option("--no-recorder", is_flag=True, help="Do not record the run.")
 @click.option("--no-evaluator", is_flag=True, help="Run no evaluator (no learning curve; for benchmarks).")
+@click.option("--deadline", type=click.FloatRange(0, min_open=True), default=2.0, show_default=True,
+              help="Lockstep: the longest a tick waits for the followers' acknowledgements [s].")
 @click.option("--faults", default=None,
-              help="Fault configuration (TOML file or inline TOML) for the leader -> follower link (shared/faults.py).")
+              help="Fault configuration (TOML file or inline TOML; default: env FLOCK_FAULTS), given to every node "
+                   "and applied where each receives (shared/faults.py); the recorder is never faulted.")
+@click.option("--zenoh-config", "zenoh_config", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              default=None, help="A Zenoh config file (TLS, authentication, ...) given to every node unchanged, but "
+                                 "for the loopback endpoints the launcher assigns (in the file's protocol, e.g. tls).")
 @click.option("--staleness", type=click.Choice(["hold", "dead-reckon"]), default="hold", show_default=True,
               help="What followers believe about the leader when its newest broadcast is old.")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary (with every node's pid) as the last line.")
 def up(episodes, followers, count, model_name, seed, alpha, planner_agents, planner_budget, planner_mode, plan_barrier,
-       clock, speed, stride, baseline, run_id, out_dir, no_recorder, no_evaluator, faults, staleness, as_json):
+       clock, speed, stride, baseline, run_id, out_dir, no_recorder, no_evaluator, deadline, faults, zenoh_config,
+       staleness, as_json):
     """Launch a whole swarm on this machine: leader, followers, planner, evaluator, recorder.
 
     Every node is its own process, talking over Zenoh (peers on loopback, no router, no
@@ -89,19 +96,25 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
             load_policy(baseline)
     except (ValueError, PolicyFileError) as exc:
         raise click.BadParameter(str(exc)) from None
-    if faults:
-        from shared.faults import load_config
+    from shared.faults import load_config
+
+    try:
+        load_config(faults)  # --faults, or FLOCK_FAULTS, which every node inherits
+    except (ValueError, OSError) as exc:
+        raise click.BadParameter(f"{exc}", param_hint="--faults" if faults else "FLOCK_FAULTS") from None
+    if zenoh_config is not None:
+        from shared.session import config_protocol
 
         try:
-            load_config(faults)
-        except (ValueError, OSError) as exc:
-            raise click.BadParameter(f"--faults: {exc}") from None
+            config_protocol(zenoh_config)
+        except ValueError as exc:
+            raise click.BadParameter(str(exc), param_hint="--zenoh-config") from None
     cfg = UpConfig(run=run_id, episodes=episodes, followers=followers, count=count, model=model_name.upper(),
                    seed=seed, alpha=alpha, planner=planner_agents > 0, planner_agents=planner_agents,
                    planner_budget=planner_budget, planner_mode=planner_mode, plan_barrier=plan_barrier, clock=clock,
                    speed=speed, stride=stride,
                    baseline=baseline, out=out_dir, recorder=not no_recorder, evaluator=not no_evaluator, faults=faults,
-                   staleness=staleness)
+                   staleness=staleness, deadline=deadline, zenoh_config=zenoh_config)
     summary = launch(cfg, progress)
     curve = summary.get("curve") or []
     if curve:

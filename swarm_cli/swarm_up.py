@@ -41,6 +41,8 @@ class UpConfig:
     staleness: str = "hold"
     clock: str = "lockstep"
     speed: float = 1.0
+    deadline: float = 2.0
+    zenoh_config: Path | None = None
     stride: int = 1
     baseline: str | None = None
     out: Path = Path("runs")
@@ -69,11 +71,20 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
     out = cfg.out / run
     out.mkdir(parents=True, exist_ok=True)
     port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    proto = "tcp"
+    if cfg.zenoh_config is not None:  # the file's protocol (tls, ...), on loopback, with our ports
+        from shared.session import config_protocol
+
+        proto = config_protocol(cfg.zenoh_config)
+    endpoint = f"{proto}/127.0.0.1:{port}"
     table_name = f"flocking-{run}"
     table = SharedQTable.create(table_name, run_id=run)
-    common = ["--run", run]
-    connect = ["--zenoh-connect", endpoint]
+    # every node: the run, the Zenoh config file (used unchanged but for the endpoints given
+    # here), the fault configuration (applied where each node receives; the recorder never is)
+    common = ["--run", run, *(["--zenoh-config", str(cfg.zenoh_config), "--zenoh-mode", "peer"] if cfg.zenoh_config
+                              else []),
+              *(["--faults", cfg.faults] if cfg.faults else [])]
+    connect = ["--zenoh-listen", f"{proto}/127.0.0.1:0", "--zenoh-connect", endpoint]
     model = ["--model", cfg.model, "--seed", str(cfg.seed), "--steps", str(cfg.steps), "--episodes",
              str(cfg.episodes)]
     specs: list[tuple[str, str, list[str]]] = []
@@ -94,12 +105,13 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
         specs.append(("follower", f"follower-{i}", [*common, "--node", f"follower-{i}", *connect, *model, "--table",
                                                      table_name, "--count", str(cfg.count), "--first-id",
                                                      str(i * cfg.count), "--alpha", cfg.alpha, "--staleness",
-                                                     cfg.staleness, *(["--faults", cfg.faults] if cfg.faults else [])]))
+                                                     cfg.staleness]))
     wait_roles = ",".join(r for r, on in (("evaluator", cfg.evaluator), ("recorder", cfg.recorder),
                                           ("planner", cfg.planner)) if on)
     leader_args = [*common, "--node", "leader", "--zenoh-listen", endpoint, *model, "--clock", cfg.clock, "--speed",
-                   str(cfg.speed), "--wait-followers", str(cfg.followers), "--wait-nodes", wait_roles, "--table",
-                   table_name, "--eval-barrier", str(cfg.stride if cfg.evaluator else 0)]
+                   str(cfg.speed), "--deadline", str(cfg.deadline), "--wait-followers", str(cfg.followers),
+                   "--wait-nodes", wait_roles, "--table", table_name, "--eval-barrier",
+                   str(cfg.stride if cfg.evaluator else 0)]
     if cfg.plan_barrier and cfg.planner:
         leader_args.append("--plan-barrier")
     # Ctrl-C and SIGTERM stop the swarm cleanly, even when the launcher was started with SIGINT
@@ -172,7 +184,9 @@ def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say) -> No
         except MessageError:
             pass
 
-    spec = SessionSpec(listen=("tcp/127.0.0.1:0",), connect=(endpoint,))
+    proto = endpoint.split("/", 1)[0]
+    spec = SessionSpec(listen=(f"{proto}/127.0.0.1:0",), connect=(endpoint,), config_file=cfg.zenoh_config,
+                       override=("mode", "listen", "connect"))
     with zenoh.open(build_config(spec)) as session:
         subs = [session.declare_subscriber(keys.gamma, on_gamma), session.declare_subscriber(keys.clock, on_clock)]
         last_gamma = None

@@ -25,10 +25,10 @@ def test_bernoulli_loss_rate_within_binomial_bounds(p):
     n = 20_000
     link = FaultyLink("flock/r/leader/state", LinkFaults(loss=p), seed=3)
     got = _run(link, n)
-    lost = link.counters["lost"]
+    dropped = link.counters["dropped"]
     lo, hi = stats.binom.interval(0.9999, n, p)
-    assert lo <= lost <= hi
-    assert len(got) == n - lost == link.counters["delivered"]
+    assert lo <= dropped <= hi
+    assert len(got) == n - dropped == link.counters["delivered"]
 
 
 def test_same_seed_same_faults_and_other_seed_differs():

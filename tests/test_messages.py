@@ -24,6 +24,11 @@ VALID = {
     "clock": dict(episode=1, tick=0, phase="start", episodes=20, steps=30, followers=5),
     "gamma": dict(node="evaluator", episode=1, gamma_ave=7.5, sigma=5.1, n=1000),
     "status": dict(node="planner", role="planner", pid=123, state="running", counters={"passes": 3.0}, time=2.0),
+    "link_counts": dict(node="leader", role="leader", seed=3, final=True, time=2.5, links=[
+        dict(key="flock/r1/follower/f0/ack", rule="follower->leader", unit="ticks", offered=31, dropped=15,
+             delivered=17, duplicated=1, reordered=0, delayed=0, pending=0, seen_duplicates=1, seen_out_of_order=0),
+        dict(key="flock/r1/status/planner", rule="", unit="ticks", offered=4, dropped=0, delivered=4, duplicated=0,
+             reordered=0, delayed=0, pending=0, seen_duplicates=0, seen_out_of_order=0)]),
 }
 
 
@@ -57,6 +62,19 @@ def test_hostile_variants_are_rejected(schema):
     for data in bad:
         with pytest.raises(MessageError):
             decode(data, schema, RUN)
+
+
+def test_link_rows_are_checked_item_by_item():
+    good = {"schema": "link_counts", "v": VERSION, "run": RUN, **VALID["link_counts"]}
+    row = good["links"][0]
+    bad_rows = [{**row, "dropped": -1}, {**row, "offered": 1.5}, {**row, "unit": "s"}, {**row, "extra": 0},
+                {k: v for k, v in row.items() if k != "pending"}, {**row, "key": "k" * 201}, "row"]
+    for r in bad_rows:
+        with pytest.raises(MessageError):
+            decode(json.dumps({**good, "links": [good["links"][1], r]}).encode(), "link_counts", RUN)
+    with pytest.raises(MessageError, match="more than"):
+        decode(json.dumps({**good, "links": [row] * 101}).encode(), "link_counts", RUN)
+    assert decode(json.dumps({**good, "links": []}).encode(), "link_counts", RUN)["links"] == []
 
 
 def test_encode_refuses_invalid_fields():
@@ -102,6 +120,7 @@ def test_keys_name_their_schema_and_node():
     assert schema_of(k.follower_state("f3")) == "follower_state" and node_of(k.follower_state("f3")) == "f3"
     assert schema_of(k.ack("f3")) == "ack" and schema_of(k.gamma) == "gamma" and schema_of(k.clock) == "clock"
     assert schema_of(k.status("planner")) == "status" and node_of(k.status("planner")) == "planner"
+    assert schema_of(k.links("f3")) == "link_counts" and node_of(k.links("f3")) == "f3"
     with pytest.raises(ValueError):
         Keys("bad run/id")
     with pytest.raises(ValueError):

@@ -75,7 +75,7 @@ def test_a_swarm_with_half_its_leader_broadcasts_lost_and_5_ticks_late_completes
         assert f["ticks"] == 3 * 31
         link = f["link"]
         # every broadcast after the first tick of an episode is offered to the faulty link
-        assert link["offered"] == 3 * 30 and 0.3 < link["lost"] / link["offered"] < 0.7
+        assert link["offered"] == 3 * 30 and 0.3 < link["dropped"] / link["offered"] < 0.7
         assert f["mean_staleness"] > 5  # at least the latency, plus the gaps of lost broadcasts
     assert not Path(f"/dev/shm/flocking-{run}").exists()
 
