@@ -5,8 +5,9 @@
   half a chunk): the file is read sequentially, record by record, and every complete chunk up
   to the cut is kept; the partial record at the end is dropped and ``truncated`` is set.
 - :func:`analyze`: the Γ_Ave series as published by the evaluator, message rates per topic
-  and per node, gaps in the tick streams, and (with ``out_dir``) the learning-curve and
-  trajectory plots.
+  and per node, gaps in the tick streams, the counters of every link where each node
+  receives (faults injected and observed, ``link_counts`` messages), and (with ``out_dir``)
+  the learning-curve and trajectory plots.
 - :func:`format_report`: the result as text.
 
 ``python -m evaluation.analyze FILE.mcap [--out DIR] [--json]`` prints the report.
@@ -192,8 +193,8 @@ def analyze(path: str | Path | Recording, out_dir: str | Path | None = None,
     ``topics`` (topic → {count, rate_hz, node, schema}; ``rate_hz`` is count / span of the log
     times, None below two messages), ``nodes`` (node → messages), ``gaps`` (topic →
     {max_gap_s, and for tick streams missing_ticks, jumps, duplicates, out_of_order}),
-    ``truncated``, ``error``, ``runs``, ``duration_s``, ``messages``, ``liveliness`` and, with
-    ``out_dir``, ``plots`` (name → PNG path). ``episode`` selects the episode of the
+    ``truncated``, ``error``, ``runs``, ``duration_s``, ``messages``, ``liveliness``, ``links``
+    (:func:`link_table`) and, with ``out_dir``, ``plots`` (name → PNG path). ``episode`` selects the episode of the
     trajectory plot (default: the last one recorded).
     """
     rec = path if isinstance(path, Recording) else read_recording(path)
@@ -233,11 +234,39 @@ def analyze(path: str | Path | Recording, out_dir: str | Path | None = None,
         "path": str(rec.path), "truncated": rec.truncated, "error": rec.error, "runs": sorted(runs),
         "messages": rec.message_count, "duration_s": ((t_max - t_min) / 1e9 if t_min is not None else 0.0),
         "gamma": gamma, "topics": topics, "nodes": dict(sorted(nodes.items())), "gaps": gaps,
-        "liveliness": liveliness,
+        "liveliness": liveliness, "links": link_table(rec),
     }
     if out_dir is not None:
         result["plots"] = write_plots(rec, Path(out_dir), gamma, episode)
     return result
+
+
+def link_table(rec: Recording) -> list[dict[str, Any]]:
+    """Every link of the run as its receiver last reported it: one row per (receiving node,
+    key) with the counters of ``link_counts`` (offered, dropped, delivered, duplicated,
+    reordered, delayed, pending, seen_duplicates, seen_out_of_order), and ``node``, ``role``,
+    ``seed``, ``final`` (from the node's last report, made as it left), ``recorded`` (messages
+    of that key in the recording: what was sent, as the never-faulted recorder received it),
+    ``loss_rate`` (dropped / offered) and ``balanced`` (offered − dropped + duplicated =
+    delivered + pending, which every consistent report satisfies)."""
+    latest: dict[tuple[str, str], dict[str, Any]] = {}
+    for td in rec.topics.values():
+        if td.schema != "link_counts":
+            continue
+        for _, m in td.messages:
+            for row in m.get("links", ()):
+                k = (m["node"], row["key"])
+                if k in latest and latest[k]["final"] and not m["final"]:
+                    continue  # the report made as the node left is its last word
+                latest[k] = {**row, "node": m["node"], "role": m["role"], "seed": m["seed"], "final": m["final"]}
+    out = []
+    for (_, key), r in sorted(latest.items()):
+        td = rec.topics.get(key)
+        r["recorded"] = len(td.messages) if td is not None else 0
+        r["loss_rate"] = r["dropped"] / r["offered"] if r["offered"] else None
+        r["balanced"] = r["offered"] - r["dropped"] + r["duplicated"] == r["delivered"] + r["pending"]
+        out.append(r)
+    return out
 
 
 # --- plots --------------------------------------------------------------------------------
@@ -343,6 +372,7 @@ def format_report(result: dict[str, Any]) -> str:
             lines.append(f"  {t}: {g['duplicates']} duplicate and {g['out_of_order']} out-of-order ticks")
     lines.append("")
     lines.append("messages per node: " + (", ".join(f"{k} {v}" for k, v in result["nodes"].items()) or "-"))
+    lines += _format_links(result.get("links") or [], result["runs"])
     if result["gamma"]:
         lines.append("")
         lines.append(f"{'episode':>7} {'Γ_Ave':>12} {'σ':>12} {'n':>6}")
@@ -353,6 +383,45 @@ def format_report(result: dict[str, Any]) -> str:
     for name, p in result.get("plots", {}).items():
         lines.append(f"plot {name}: {p}")
     return "\n".join(lines)
+
+
+def _format_links(links: list[dict[str, Any]], runs: list[str]) -> list[str]:
+    if not links:
+        return []
+    lines = ["", "links, where each node receives (faulted links one by one; counts as last reported):"]
+    prefix = f"flock/{runs[0]}/" if len(runs) == 1 else ""
+
+    def rel(key: str) -> str:
+        return key[len(prefix):] if prefix and key.startswith(prefix) else key
+
+    faulted = [r for r in links if r["rule"]]
+    if faulted:
+        w = max(len(rel(r["key"])) for r in faulted)
+        wr = max(len(r["rule"]) for r in faulted)
+        wn = max(len(r["node"]) for r in faulted)
+        lines.append(f"{'receiver':<{wn}}  {'link':<{w}}  {'rule':<{wr}} {'unit':<5} {'offered':>7} {'recorded':>8} "
+                     f"{'dropped':>7} {'loss':>6} {'dup':>5} {'reord':>5} {'delayed':>7} {'delivered':>9} "
+                     f"{'pending':>7} {'seen dup':>8} {'seen ooo':>8}")
+        for r in faulted:
+            loss = "-" if r["loss_rate"] is None else f"{100 * r['loss_rate']:.1f}%"
+            flag = "" if r["balanced"] else "  UNBALANCED"
+            flag += "" if r["final"] else "  (no final report)"
+            lines.append(f"{r['node']:<{wn}}  {rel(r['key']):<{w}}  {r['rule']:<{wr}} {r['unit']:<5} "
+                         f"{r['offered']:>7} {r['recorded']:>8} {r['dropped']:>7} {loss:>6} {r['duplicated']:>5} "
+                         f"{r['reordered']:>5} {r['delayed']:>7} {r['delivered']:>9} {r['pending']:>7} "
+                         f"{r['seen_duplicates']:>8} {r['seen_out_of_order']:>8}{flag}")
+    clean: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for r in links:
+        if not r["rule"]:
+            clean[r["node"]].append(r)
+    for node, rows in sorted(clean.items()):
+        off = sum(r["offered"] for r in rows)
+        dlv = sum(r["delivered"] for r in rows)
+        lines.append(f"{node}: {len(rows)} clean links, {off} messages offered, {dlv} delivered")
+    bad = [r for r in links if not r["balanced"]]
+    if bad:
+        lines.append(f"{len(bad)} link reports do not balance (offered - dropped + duplicated != delivered + pending)")
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:

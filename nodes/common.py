@@ -236,4 +236,5 @@ class Node:
             self.token.undeclare()
         self.session.close()
         if summary is not None:
-            print(json.dumps(summary), flush=True)
+            extra = {"stopped_leader_gone": True} if self.counters.get("stopped_leader_gone") else {}
+            print(json.dumps({**summary, **extra, "links": self.links.snapshot()}), flush=True)

@@ -9,8 +9,9 @@ late it arrives, whether it is duplicated and whether it overtakes its predecess
   and loss probabilities ``loss_good`` and ``loss_bad`` in each state);
 - **latency**: fixed ``latency`` plus uniform jitter in [0, ``jitter``], in ticks or in
   milliseconds (``unit``);
-- **reordering**: with probability ``reorder`` a message is held back by one extra unit, so
-  that the next one overtakes it;
+- **reordering**: with probability ``reorder`` a message is held back by 1.5 extra units
+  (:data:`REORDER_HOLD`), so that what arrives in the next unit overtakes it (in ticks: it is
+  delivered at the end of the next tick; in milliseconds, jitter reorders more);
 - **duplication**: with probability ``duplicate`` a second copy is delivered one unit later.
 
 Every draw comes from a ``numpy.random.Generator`` seeded by (seed, link name), so a faulty
@@ -42,6 +43,11 @@ from typing import Any
 import numpy as np
 
 UNITS = ("ticks", "ms")
+REORDER_HOLD = 1.5
+"""Extra delay of a reordered message, in the link's unit: more than one unit, so that the
+next message (offered one tick later, with the same latency) is delivered before it. (With a
+hold of exactly one unit a held message fell due together with its successor and, ties going
+to the older message, was never overtaken.)"""
 ROLE_PAIRS: dict[str, tuple[str, str | None]] = {
     "leader->follower": ("flock/*/leader/state", "follower"),
     "follower->leader": ("flock/*/follower/*/ack", "leader"),
@@ -140,7 +146,7 @@ class FaultyLink:
             return
         delay = f.latency + (self._rng.random() * f.jitter if f.jitter else 0.0)
         if f.reorder and self._rng.random() < f.reorder:
-            delay += 1.0
+            delay += REORDER_HOLD
             self.counters["reordered"] += 1
         if delay > 0:
             self.counters["delayed"] += 1

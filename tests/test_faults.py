@@ -77,6 +77,16 @@ def test_reordering_and_duplication():
     assert inversions > 0 and link.counters["reordered"] > 0
 
 
+def test_reordering_alone_lets_the_next_message_overtake():
+    link = FaultyLink("k", LinkFaults(reorder=0.2), seed=5)
+    got = [m for _, m in _run(link, 3000)]
+    assert sorted(got) == list(range(3000)) and link.counters["reordered"] > 0
+    overtaken = sum(1 for i in range(len(got) - 1) if got[i] > got[i + 1])
+    # a held message goes after its successor unless that one is held too (probability 0.2)
+    lo, hi = stats.binom.interval(0.9999, link.counters["reordered"], 0.8)
+    assert lo <= overtaken <= hi
+
+
 def test_key_expressions_and_role_pairs():
     assert key_matches("flock/*/leader/state", "flock/r1/leader/state")
     assert not key_matches("flock/*/leader/state", "flock/r1/leader/transition")

@@ -1,0 +1,390 @@
+"""Faults on every link, at the receiving side (shared.faults.ReceivingLinks in Node.subscribe),
+and the per-link counters: unit tests of the receiving layer (selection by key, role pair and
+receiver; ticks and milliseconds; seeding; observed counts; the published schema), one node
+with real Zenoh sessions, and real swarms: lossy acknowledgements in lockstep complete, the
+recorded per-link counts balance and match the settings, the same fault seed repeats the
+same counts, and a follower whose clock link loses everything still ends."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from scipy import stats
+
+from evaluation.analyze import analyze, format_report
+from shared.faults import COUNTERS, ReceivingLinks, load_config
+from shared.keys import Keys
+from shared.messages import decode, encode
+from shared.session import SessionSpec, free_port, open_session
+
+REPO = Path(__file__).resolve().parents[1]
+BOUND = 0.9999
+"""Coverage of the binomial intervals the counts are checked against."""
+
+
+def _layer(cfg: str, node: str = "leader", role: str = "leader", run: str = "r1"):
+    got: list = []
+    return ReceivingLinks(load_config(cfg), node, role, Keys(run).base, got.append), got
+
+
+def _ack(episode: int, tick: int, node: str = "f0") -> dict:
+    return {"episode": episode, "tick": tick, "node": node}
+
+
+def _balanced(row: dict) -> bool:
+    return row["offered"] - row["dropped"] + row["duplicated"] == row["delivered"] + row["pending"]
+
+
+# --- the receiving layer ------------------------------------------------------------------
+def test_loss_is_applied_at_the_receiver_and_counted():
+    links, got = _layer('seed = 2\n[[link]]\nlink = "follower->leader"\nloss = 0.3\n')
+    key = Keys("r1").ack("f0")
+    n = 5000
+    for t in range(n):
+        links.offer(key, _ack(t // 31, t % 31), ("ack", t))
+    (row,) = links.snapshot()
+    assert row["key"] == key and row["rule"] == "follower->leader" and row["offered"] == n
+    lo, hi = stats.binom.interval(BOUND, n, 0.3)
+    assert lo <= row["dropped"] <= hi
+    assert len(got) == row["delivered"] == n - row["dropped"] and _balanced(row)
+    assert [x[1] for x in got] == sorted(x[1] for x in got)  # loss alone keeps the order
+
+
+def test_a_clean_link_is_counted_and_untouched():
+    links, got = _layer('[[link]]\nlink = "follower->leader"\nloss = 1.0\n')
+    key = Keys("r1").gamma
+    for e in range(20):
+        links.offer(key, {"episode": e}, e)
+    (row,) = links.snapshot()
+    assert row["rule"] == "" and row["offered"] == row["delivered"] == 20 and got == list(range(20))
+
+
+def test_rules_select_by_key_role_pair_and_receiver():
+    cfg = ('[[link]]\nlink = "leader->all"\nreceiver = "planner"\nloss = 1.0\n'
+           '[[link]]\nkey = "flock/*/follower/*/transition"\nreceiver = "follower-1*"\nduplicate = 1.0\n'
+           '[[link]]\nlink = "follower->leader"\nlatency = 2\n')
+    k = Keys("r1")
+    planner, _ = _layer(cfg, "planner", "planner")
+    evaluator, _ = _layer(cfg, "evaluator", "evaluator")
+    assert planner.rule_of(k.clock).label == "leader->all" and evaluator.rule_of(k.clock) is None
+    f12, _ = _layer(cfg, "follower-12", "follower")
+    f2, _ = _layer(cfg, "follower-2", "follower")
+    assert f12.rule_of(k.follower_transition("x")).faults.duplicate == 1.0
+    assert f2.rule_of(k.follower_transition("x")) is None
+    leader, _ = _layer(cfg)
+    assert leader.rule_of(k.ack("f0")).faults.latency == 2
+    assert planner.rule_of(k.ack("f0")) is None  # follower->leader applies at the leader only
+
+
+def test_latency_in_ticks_follows_the_leaders_ticks():
+    links, got = _layer('[[link]]\nlink = "follower->leader"\nlatency = 2\n')
+    key = Keys("r1").ack("f0")
+    arrivals = {}
+    for t in range(10):
+        assert links.advance_tick(0, t)
+        assert not links.advance_tick(0, t)  # a tick seen twice is one tick
+        links.offer(key, _ack(0, t), t)
+        for x in got:
+            arrivals.setdefault(x, t)
+    assert arrivals == {t: t + 2 for t in range(8)}
+    (row,) = links.snapshot()
+    assert row["pending"] == 2 and row["delayed"] == 10 and _balanced(row)
+
+
+def test_latency_in_ms_is_served_by_the_delivery_thread():
+    links, got = _layer('[[link]]\nlink = "follower->leader"\nlatency = 80\nunit = "ms"\n')
+    stamps: list[float] = []
+    links._deliver = lambda item: (got.append(item), stamps.append(time.monotonic()))
+    periods = []
+    links.start(0.05, lambda: periods.append(1))
+    try:
+        t0 = time.monotonic()
+        for i in range(5):
+            links.offer(Keys("r1").ack("f0"), _ack(0, i), i)
+        assert got == []  # nothing arrives early, and nothing else calls for the delivery
+        t_end = time.monotonic() + 5
+        while len(got) < 5 and time.monotonic() < t_end:
+            time.sleep(0.01)
+    finally:
+        links.stop()
+    assert got == list(range(5))
+    assert all(s - t0 >= 0.079 for s in stamps) and max(stamps) - t0 < 2.0
+    assert periods  # the periodic call (the node publishes its counters from it)
+
+
+def test_same_seed_same_faults_in_any_run_other_receivers_differ():
+    cfg = 'seed = 9\n[[link]]\nkey = "flock/**"\nloss = 0.4\nduplicate = 0.2\nreorder = 0.1\n'
+
+    def run(run_id: str, node: str, seed_cfg: str = cfg):
+        links, got = _layer(seed_cfg, node, "leader", run_id)
+        key = Keys(run_id).ack("f0")
+        for t in range(600):
+            links.advance_tick(t // 31, t % 31)
+            links.offer(key, _ack(t // 31, t % 31), t)
+        return [{k: v for k, v in r.items() if k != "key"} for r in links.snapshot()], got
+
+    a, b = run("runA", "leader"), run("runB", "leader")
+    assert a == b  # the run id is not part of the seed
+    assert run("runA", "leader-2") != a  # each receiver draws its own faults
+    assert run("runA", "leader", cfg.replace("seed = 9", "seed = 10")) != a
+
+
+def test_observed_duplicates_and_reordering():
+    links, got = _layer('[[link]]\nlink = "follower->leader"\nduplicate = 1.0\n')
+    key = Keys("r1").ack("f0")
+    for t in range(30):
+        links.advance_tick(0, t)
+        links.offer(key, _ack(0, t), t)
+    links.advance_tick(0, 30)
+    (row,) = links.snapshot()
+    assert row["duplicated"] == 30 and row["seen_duplicates"] == 30 and len(got) == 60
+    links2, _ = _layer('seed = 1\n[[link]]\nlink = "follower->leader"\nreorder = 0.5\n')
+    for t in range(300):
+        links2.advance_tick(t // 31, t % 31)
+        links2.offer(key, _ack(t // 31, t % 31), t)
+    (row2,) = links2.snapshot()
+    assert row2["reordered"] > 0 and 0 < row2["seen_out_of_order"] <= row2["reordered"]
+
+
+def test_link_counts_messages_validate():
+    links, _ = _layer('[[link]]\nkey = "flock/**"\nloss = 0.5\n')
+    for i in range(40):
+        links.offer(Keys("r1").ack(f"f{i % 3}"), _ack(0, i), i)
+    rows = links.snapshot()
+    assert len(rows) == 3 and all(set(COUNTERS) <= set(r) for r in rows)
+    msg = decode(encode("link_counts", "r1", node="leader", role="leader", seed=0, final=False, time=1.0,
+                        links=rows), "link_counts", "r1")
+    assert msg["links"] == rows
+
+
+@pytest.mark.parametrize("text, msg", [
+    ('[[link]]\nkey = "flock/*/leader/stat"\nloss = 0.1\n', "matches no message key"),
+    ('[[link]]\nkey = "flock/*/alive/**"\nloss = 0.1\n', "matches no message key"),
+    ('[[link]]\nkey = "flock//clock"\n', "not a key expression"),
+    ('[[link]]\nlink = "leader->all"\nreceiver = "recorder"\n', "never faulted"),
+    ('[[link]]\nlink = "follower->leader"\nreceiver = "planner"\n', "names its receiver"),
+    ('[[link]]\nkey = "flock/**"\nreceiver = "a b"\n', "receiver must be"),
+    ('[link]\nkey = "flock/**"\n', "array of tables"),
+    ("no_such_faults.toml", "file not found"),
+])
+def test_bad_link_configuration_is_a_clear_error(text, msg):
+    with pytest.raises(ValueError, match=msg):
+        load_config(text)
+
+
+def test_a_node_refuses_a_bad_configuration_before_it_starts():
+    res = subprocess.run([sys.executable, "-m", "swarm_cli.main", "node", "planner", "--run", "bad", "--table",
+                          "flocking-none", "--faults", '[[link]]\nkey = "flock/*/nothing"\n'],
+                         capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert res.returncode != 0 and "bad fault configuration" in res.stderr and "matches no message key" in res.stderr
+    res = subprocess.run([sys.executable, "-m", "swarm_cli.main", "up", "--episodes", "1", "--faults",
+                          "loss = 2"], capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert res.returncode == 2 and "unknown fault settings" in res.stderr
+    env = {**os.environ, "FLOCK_FAULTS": '[[link]]\nlink = "leader->moon"\n'}
+    res = subprocess.run([sys.executable, "-m", "swarm_cli.main", "up", "--episodes", "1"], capture_output=True,
+                         text=True, timeout=120, cwd=REPO, env=env)
+    assert res.returncode == 2 and "FLOCK_FAULTS" in res.stderr and "unknown role pair" in res.stderr
+
+
+# --- one node, real Zenoh sessions --------------------------------------------------------
+def test_node_subscriptions_go_through_the_faulty_links():
+    import signal
+
+    from nodes.common import Node
+
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}  # Node sets its own
+    port = free_port()
+    run = f"nd{os.getpid()}"
+    k = Keys(run)
+    args = argparse.Namespace(run=run, node="leader", zenoh_mode=None, zenoh_listen=f"tcp/127.0.0.1:{port}",
+                              zenoh_connect=None, zenoh_config=None,
+                              faults='seed = 4\n[[link]]\nlink = "follower->leader"\nloss = 0.5\n')
+    node = Node(args, "leader")
+    pub_sess = open_session(SessionSpec(connect=(f"tcp/127.0.0.1:{port}",)))
+    counts: list = []
+    sub = pub_sess.declare_subscriber(k.links("leader"), lambda s: counts.append(s.payload.to_bytes()))
+    try:
+        node.subscribe(k.acks, "ack")
+        node.subscribe(k.gamma, "gamma")
+        pub = pub_sess.declare_publisher(k.ack("f0"), congestion_control=zenoh.CongestionControl.BLOCK)
+        t_end = time.time() + 10
+        while not pub.matching_status.matching and time.time() < t_end:
+            time.sleep(0.02)
+        n = 400
+        for t in range(n):
+            pub.put(encode("ack", run, node="f0", episode=0, tick=t, followers=1, learning=1))
+        pub_sess.put(k.gamma, encode("gamma", run, node="ev", episode=0, gamma_ave=1.0, sigma=1.0, n=10))
+        got = []
+        t_end = time.time() + 10
+        while time.time() < t_end:
+            item = node.get(0.2)
+            if item is None:
+                rows = {r["key"]: r for r in node.links.snapshot()}
+                if rows.get(k.ack("f0"), {}).get("offered") == n and k.gamma in rows:
+                    break
+                continue
+            got.append(item)
+        rows = {r["key"]: r for r in node.links.snapshot()}
+        ack = rows[k.ack("f0")]
+        assert ack["offered"] == n and ack["rule"] == "follower->leader"
+        lo, hi = stats.binom.interval(BOUND, n, 0.5)
+        assert lo <= ack["dropped"] <= hi
+        assert sum(1 for tag, _, _ in got if tag == "ack") == ack["delivered"] == n - ack["dropped"]
+        assert rows[k.gamma]["rule"] == "" and [tag for tag, _, _ in got if tag == "gamma"] == ["gamma"]
+        node.publish_links(final=True)
+        t_end = time.time() + 5
+        while not counts and time.time() < t_end:
+            time.sleep(0.02)
+        last = decode(counts[-1], "link_counts", run)
+        assert last["node"] == "leader" and {r["key"] for r in last["links"]} == {k.ack("f0"), k.gamma}
+    finally:
+        sub.undeclare()
+        pub_sess.close()
+        node.close()
+        for sig, h in handlers.items():
+            signal.signal(sig, h)
+
+
+# --- real swarms --------------------------------------------------------------------------
+EPISODES, STEPS = 3, 30
+ACK_LOSS, TR_LOSS, TR_DUP = 0.5, 0.2, 0.1
+LOSSY = (f'seed = 11\n[[link]]\nlink = "follower->leader"\nloss = {ACK_LOSS}\n'
+         f'[[link]]\nlink = "follower->planner"\nloss = {TR_LOSS}\nduplicate = {TR_DUP}\n')
+
+
+def _up(tmp: Path, run: str, faults: str, *extra: str) -> tuple[dict, subprocess.CompletedProcess]:
+    cmd = [sys.executable, "-m", "swarm_cli.main", "up", "--episodes", str(EPISODES), "--steps", str(STEPS),
+           "--followers", "2", "--planner-agents", "2000", "--deadline", "0.25", "--faults", faults, "--run", run,
+           "--out", str(tmp), "--json", *extra]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=400, cwd=REPO)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return json.loads(res.stdout.strip().splitlines()[-1]), res
+
+
+@pytest.fixture(scope="module")
+def lossy_runs(tmp_path_factory):
+    """Two swarms with half the acknowledgements lost and the planner's transitions lost and
+    duplicated, the same fault seed, two run ids."""
+    tmp = tmp_path_factory.mktemp("links")
+    return [_up(tmp, f"lk{i}{os.getpid()}", LOSSY) for i in range(2)]
+
+
+def _ack_links(summary: dict) -> dict[str, dict]:
+    return {r["key"].split("/", 2)[2]: r for r in summary["node_summaries"]["leader"]["links"] if r["rule"]}
+
+
+def test_a_lockstep_swarm_with_half_its_acks_lost_completes(lossy_runs):
+    for s, _ in lossy_runs:
+        assert all(code == 0 for code in s["exit_codes"].values()), s["exit_codes"]
+        lead = s["leader"]
+        assert lead["episodes"] == EPISODES and lead["ticks"] == EPISODES * (STEPS + 1)
+        # the lost acknowledgements did reach the clock: ticks ran into the deadline, and the run still ended
+        assert lead["tick_timeouts"] > 0
+        assert [p["episode"] for p in s["curve"]] == list(range(EPISODES + 1))
+        for i in range(2):
+            assert s["node_summaries"][f"follower-{i}"]["ticks"] == EPISODES * (STEPS + 1)
+        assert not Path(f"/dev/shm/flocking-{s['run']}").exists()
+
+
+def test_recorded_link_counts_balance_and_match_the_settings(lossy_runs):
+    s, _ = lossy_runs[0]
+    rec = analyze(s["recording"])
+    links = rec["links"]
+    base = f"flock/{s['run']}/"
+    by = {(r["node"], r["key"][len(base):]): r for r in links}
+    receivers = {"leader", "planner", "evaluator", "follower-0", "follower-1"}
+    assert {r["node"] for r in links} == receivers
+    for r in links:
+        assert r["final"], r  # every node's last report, made as it left, is in the recording
+        assert _balanced(r) and r["balanced"], r
+        # no latency: only a duplicate of a follower's transition of the very last tick can still wait for a tick
+        assert r["pending"] <= (1 if r["key"].endswith("/transition") and r["node"] == "planner" else 0), r
+    for i in range(2):
+        ack = by[("leader", f"follower/follower-{i}/ack")]
+        # the leader's end of the link saw every acknowledgement the follower sent (the recorder's count)
+        assert ack["rule"] == "follower->leader" and ack["offered"] == ack["recorded"] == EPISODES * (STEPS + 1)
+        lo, hi = stats.binom.interval(BOUND, ack["offered"], ACK_LOSS)
+        assert lo <= ack["dropped"] <= hi and ack["duplicated"] == 0
+        assert ack["delivered"] == ack["offered"] - ack["dropped"]
+        tr = by[("planner", f"follower/follower-{i}/transition")]
+        assert tr["rule"] == "follower->planner" and tr["offered"] == tr["recorded"] > 0
+        lo, hi = stats.binom.interval(BOUND, tr["offered"], TR_LOSS)
+        assert lo <= tr["dropped"] <= hi
+        lo, hi = stats.binom.interval(BOUND, tr["offered"] - tr["dropped"], TR_DUP)
+        assert lo <= tr["duplicated"] <= hi and tr["seen_duplicates"] == tr["duplicated"] - tr["pending"]
+        assert tr["delivered"] == tr["offered"] - tr["dropped"] + tr["duplicated"] - tr["pending"]
+    # links without a rule are clean: everything offered was delivered, as often as it was sent
+    for r in links:
+        if not r["rule"]:
+            assert r["offered"] == r["delivered"] and r["dropped"] == r["duplicated"] == 0, r
+    assert by[("follower-0", "leader/state")]["offered"] == EPISODES * STEPS  # tick 0 of an episode is exact
+    text = format_report(rec)
+    assert "follower->leader" in text and "follower->planner" in text and "UNBALANCED" not in text
+    res = subprocess.run([sys.executable, "-m", "swarm_cli.main", "analyze", s["recording"], "--json"],
+                         capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert json.loads(res.stdout.strip().splitlines()[-1])["links"] == json.loads(json.dumps(links))
+    assert "follower->leader" in res.stdout
+
+
+def test_the_same_fault_seed_gives_the_same_counts(lossy_runs):
+    (a, _), (b, _) = lossy_runs
+    assert a["run"] != b["run"]
+    la, lb = _ack_links(a), _ack_links(b)
+    assert set(la) == {"follower/follower-0/ack", "follower/follower-1/ack"} and set(la) == set(lb)
+    for key in la:
+        ca = {c: la[key][c] for c in ("offered", "dropped", "delivered", "duplicated")}
+        assert ca == {c: lb[key][c] for c in ca}, key
+    # the leader's summary and its recorded final report agree
+    rec = {r["key"].split("/", 2)[2]: r for r in analyze(a["recording"])["links"] if r["node"] == "leader"}
+    for key, r in la.items():
+        assert {c: rec[key][c] for c in COUNTERS} == {c: r[c] for c in COUNTERS}
+
+
+def test_followers_end_when_every_clock_message_is_lost_and_delays_are_delivered(tmp_path):
+    """The followers' clock link loses everything, so the leader's 'done' never reaches them:
+    they still act on every tick and end once the leader is gone. Meanwhile the planner gets
+    the leader's transitions two ticks late and the followers' 30 ± 20 ms late."""
+    faults = ('seed = 1\n[[link]]\nlink = "leader->all"\nreceiver = "follower"\nloss = 1.0\n'
+              '[[link]]\nlink = "leader->planner"\nlatency = 2\n'
+              '[[link]]\nlink = "follower->planner"\nlatency = 30\njitter = 20\nunit = "ms"\n')
+    run = f"lkc{os.getpid()}"
+    t0 = time.monotonic()
+    s, _ = _up(tmp_path, run, faults, "--no-evaluator")
+    assert time.monotonic() - t0 < 300
+    assert all(code == 0 for code in s["exit_codes"].values()), s["exit_codes"]
+    rec = analyze(s["recording"])
+    base = f"flock/{run}/"
+    by = {(r["node"], r["key"][len(base):]): r for r in rec["links"]}
+    for i in range(2):
+        f = s["node_summaries"][f"follower-{i}"]
+        assert f["ticks"] == EPISODES * (STEPS + 1) and f.get("stopped_leader_gone") is True
+        clock = by[(f"follower-{i}", "clock")]
+        assert clock["offered"] == 2 * EPISODES + 1 == clock["dropped"] and clock["delivered"] == 0
+    lt = by[("planner", "leader/transition")]
+    # every transition but those of the last two ticks was delivered (no tick came after them)
+    assert lt["offered"] == EPISODES * STEPS and lt["delayed"] == lt["offered"] and lt["pending"] == 2
+    assert lt["delivered"] == lt["offered"] - 2
+    for i in range(2):
+        ft = by[("planner", f"follower/follower-{i}/transition")]
+        assert ft["unit"] == "ms" and ft["delayed"] == ft["offered"] > 0 and ft["balanced"]
+        assert ft["delivered"] >= ft["offered"] - 5  # only what was in flight as the planner left
+    assert s["node_summaries"]["planner"]["model_samples"] > 0
+    assert all(r["balanced"] for r in rec["links"])
+
+
+def test_threads_are_not_left_behind():
+    """ReceivingLinks.stop ends its delivery thread."""
+    links, _ = _layer("")
+    links.start(0.01, lambda: None)
+    links.stop()
+    assert not [t for t in threading.enumerate() if t.name == "links-leader" and t.is_alive()]
