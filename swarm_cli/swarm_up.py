@@ -203,10 +203,16 @@ def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say) -> No
             dead = [p.name for p in procs if p.popen.poll() not in (None, 0)]
             if dead:
                 say(f"  warning: {', '.join(dead)} exited early; see their logs")
-        # after the leader: the evaluator's last evaluation and the recorder's footer
+        # after the leader: the evaluator's last evaluation and the recorder's footer; the other
+        # nodes end on the clock's 'done' (or, when faults may have lost it, once the leader is
+        # gone), and are given a little while to do so before they are stopped
         t_end = time.time() + 120
-        while time.time() < t_end and any(p.popen.poll() is None for p in procs if p.role in ("evaluator",
-                                                                                                "recorder")):
+        t_others = time.time() + 15
+
+        def waiting(p: Proc) -> bool:
+            return p.popen.poll() is None and (p.role in ("evaluator", "recorder") or time.time() < t_others)
+
+        while time.time() < t_end and any(waiting(p) for p in procs):
             time.sleep(0.2)
             while events:
                 kind, m = events.pop(0)

@@ -255,14 +255,14 @@ def test_node_subscriptions_go_through_the_faulty_links():
 
 
 # --- real swarms --------------------------------------------------------------------------
-EPISODES, STEPS = 3, 30
+EPISODES, STEPS = 3, 30  # swarm up flies 30 steps per episode
 ACK_LOSS, TR_LOSS, TR_DUP = 0.5, 0.2, 0.1
 LOSSY = (f'seed = 11\n[[link]]\nlink = "follower->leader"\nloss = {ACK_LOSS}\n'
          f'[[link]]\nlink = "follower->planner"\nloss = {TR_LOSS}\nduplicate = {TR_DUP}\n')
 
 
 def _up(tmp: Path, run: str, faults: str, *extra: str) -> tuple[dict, subprocess.CompletedProcess]:
-    cmd = [sys.executable, "-m", "swarm_cli.main", "up", "--episodes", str(EPISODES), "--steps", str(STEPS),
+    cmd = [sys.executable, "-m", "swarm_cli.main", "up", "--episodes", str(EPISODES),
            "--followers", "2", "--planner-agents", "2000", "--deadline", "0.25", "--faults", faults, "--run", run,
            "--out", str(tmp), "--json", *extra]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=400, cwd=REPO)
@@ -371,13 +371,16 @@ def test_followers_end_when_every_clock_message_is_lost_and_delays_are_delivered
         clock = by[(f"follower-{i}", "clock")]
         assert clock["offered"] == 2 * EPISODES + 1 == clock["dropped"] and clock["delivered"] == 0
     lt = by[("planner", "leader/transition")]
-    # every transition but those of the last two ticks was delivered (no tick came after them)
-    assert lt["offered"] == EPISODES * STEPS and lt["delayed"] == lt["offered"] and lt["pending"] == 2
-    assert lt["delivered"] == lt["offered"] - 2
+    assert lt["offered"] == EPISODES * STEPS and lt["delayed"] == lt["offered"] and lt["balanced"]
+    # the last two can never be delivered: no tick comes after them. The planner sees the ticks on
+    # another key, which Zenoh delivers on another thread, so a few more may be caught in flight,
+    # but never more than the last episode's
+    assert 2 <= lt["pending"] < STEPS and lt["delivered"] == lt["offered"] - lt["pending"]
     for i in range(2):
         ft = by[("planner", f"follower/follower-{i}/transition")]
         assert ft["unit"] == "ms" and ft["delayed"] == ft["offered"] > 0 and ft["balanced"]
-        assert ft["delivered"] >= ft["offered"] - 5  # only what was in flight as the planner left
+        # delivered by the delivery thread; what was still in flight when the planner left is pending
+        assert ft["delivered"] > 0 and ft["delivered"] + ft["pending"] == ft["offered"]
     assert s["node_summaries"]["planner"]["model_samples"] > 0
     assert all(r["balanced"] for r in rec["links"])
 
