@@ -1,0 +1,293 @@
+"""Access control: a swarm runs with a Zenoh configuration that enables user/password
+authentication (through `swarm up --zenoh-config`, with the documented example file) or TLS
+(`swarm node` processes, each with its own file used unchanged, certificates made at test
+time by docs/zenoh/make-certs.sh), all on 127.0.0.1. Sessions with wrong credentials, an
+untrusted certificate authority or no TLS receive nothing and cannot join, and every payload
+on the wire is a JSON message of its key's schema, never a pickle."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from shared.keys import Keys, schema_of
+from shared.messages import decode
+from shared.session import SessionSpec, free_port, open_session
+
+REPO = Path(__file__).resolve().parents[1]
+DOCS = REPO / "docs" / "zenoh"
+EPISODES, STEPS = 3, 30
+
+
+class Tap:
+    """A plain Zenoh session that subscribes to a whole run and keeps every raw sample."""
+
+    def __init__(self, run: str, spec: SessionSpec):
+        self.samples: list[tuple[str, str, bytes]] = []
+        self.session = open_session(spec)
+        self._sub = self.session.declare_subscriber(Keys(run).all, self._on)
+
+    def _on(self, s) -> None:
+        self.samples.append((str(s.key_expr), str(s.kind), s.payload.to_bytes()))
+
+    def peers(self) -> int:
+        return len(list(self.session.info.peers_zid()))
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self.session.close()
+
+
+def _file_spec(cfg: Path, endpoint: str) -> SessionSpec:
+    proto = endpoint.split("/", 1)[0]
+    return SessionSpec(config_file=cfg, listen=(f"{proto}/127.0.0.1:0",), connect=(endpoint,),
+                       override=("mode", "listen", "connect"))
+
+
+def _last_json(text: str) -> dict:
+    return json.loads([line for line in text.strip().splitlines() if line.startswith("{")][-1])
+
+
+def _node(role: str, *args: str, cwd: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "swarm_cli.main", "node", role, *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=cwd)
+
+
+def _stop(p: subprocess.Popen, timeout: float = 20) -> tuple[str, str]:
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+    try:
+        return p.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        return p.communicate()
+
+
+# --- user/password, through swarm up --------------------------------------------------------
+@pytest.fixture(scope="module")
+def usrpwd_run(tmp_path_factory):
+    """`swarm up` with docs/zenoh/usrpwd.json5 (copied unchanged, with its dictionary, into the
+    working directory), watched by a tap with the right credentials, taps with a wrong password
+    and with none, and a follower node with the wrong password."""
+    work = tmp_path_factory.mktemp("usrpwd")
+    for name in ("usrpwd.json5", "usrpwd-dictionary.txt"):
+        shutil.copy(DOCS / name, work / name)
+    good = work / "usrpwd.json5"
+    text = good.read_text()
+    assert 'password: "change-me"' in text
+    bad = work / "wrong.json5"
+    bad.write_text(text.replace('password: "change-me"', 'password: "not-the-password"'))
+    run = f"auth{os.getpid()}"
+    cmd = [sys.executable, "-m", "swarm_cli.main", "up", "--zenoh-config", "usrpwd.json5", "--episodes",
+           str(EPISODES), "--followers", "1", "--planner-agents", "2000", "--run", run, "--out", str(work / "runs"),
+           "--json"]
+    up = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=work)
+    err_lines: list[str] = []
+    found = threading.Event()
+
+    def read_err() -> None:
+        for line in up.stderr:
+            err_lines.append(line)
+            if "leader on" in line:
+                found.set()
+
+    reader = threading.Thread(target=read_err, daemon=True)
+    reader.start()
+    taps: dict[str, Tap] = {}
+    intruder = None
+    try:
+        assert found.wait(120), "".join(err_lines)[-3000:]
+        endpoint = re.search(r"leader on (\S+);", "".join(err_lines)).group(1)
+        assert endpoint.startswith("tcp/127.0.0.1:")
+        cwd = os.getcwd()
+        os.chdir(work)  # the dictionary file's path is relative, as the nodes see it
+        try:
+            taps["right"] = Tap(run, _file_spec(good, endpoint))
+            taps["wrong"] = Tap(run, _file_spec(bad, endpoint))
+            taps["none"] = Tap(run, SessionSpec(connect=(endpoint,)))
+        finally:
+            os.chdir(cwd)
+        intruder = _node("follower", "--run", run, "--node", "intruder", "--table", f"flocking-{run}",
+                         "--zenoh-config", str(bad), "--zenoh-connect", endpoint, cwd=work)
+        peers = dict.fromkeys(taps, 0)  # the most peers each tap had while the swarm ran
+
+        def sample_peers() -> None:
+            while up.poll() is None:
+                for name, t in taps.items():
+                    peers[name] = max(peers[name], t.peers())
+                time.sleep(0.2)
+
+        sampler = threading.Thread(target=sample_peers, daemon=True)
+        sampler.start()
+        out = up.stdout.read()  # stderr is the reader thread's
+        up.wait(timeout=400)
+        reader.join(10)
+        sampler.join(10)
+        assert up.returncode == 0, "".join(err_lines)[-3000:]
+        summary = _last_json(out)
+        i_out, i_err = _stop(intruder)
+        return {"run": run, "summary": summary, "taps": {k: t.samples for k, t in taps.items()}, "peers": peers,
+                "intruder": (intruder.returncode, i_out, i_err)}
+    finally:
+        if up.poll() is None:
+            up.send_signal(signal.SIGINT)
+            up.wait(timeout=60)
+        if intruder is not None and intruder.poll() is None:
+            intruder.kill()
+            intruder.communicate()
+        for t in taps.values():
+            t.close()
+
+
+def test_a_swarm_with_user_password_authentication_completes(usrpwd_run):
+    s = usrpwd_run["summary"]
+    assert all(code == 0 for code in s["exit_codes"].values()), s["exit_codes"]
+    assert s["leader"]["episodes"] == EPISODES and s["leader"]["tick_timeouts"] == 0
+    assert [p["episode"] for p in s["curve"]] == list(range(EPISODES + 1))
+    assert s["node_summaries"]["follower-0"]["ticks"] == EPISODES * (STEPS + 1)
+    # the tap with the right credentials saw the run: the leader's ticks and the clock's 'done'
+    right = usrpwd_run["taps"]["right"]
+    run = usrpwd_run["run"]
+    ticks = [k for k, _, _ in right if k == Keys(run).leader_state]
+    assert len(ticks) > 0 and usrpwd_run["peers"]["right"] >= 1
+    clocks = [json.loads(p) for k, _, p in right if k == Keys(run).clock]
+    assert clocks and clocks[-1]["phase"] == "done"
+
+
+def test_wrong_or_missing_credentials_neither_receive_nor_join(usrpwd_run):
+    for name in ("wrong", "none"):
+        assert usrpwd_run["taps"][name] == [] and usrpwd_run["peers"][name] == 0, name
+    code, out, err = usrpwd_run["intruder"]
+    assert code == 0, err[-2000:]
+    intruder = _last_json(out)
+    assert intruder["ticks"] == 0 and intruder["updates"] == 0  # it never received a tick
+    # and the leader never counted it: every episode started with the one authenticated follower
+    run = usrpwd_run["run"]
+    starts = [json.loads(p) for k, _, p in usrpwd_run["taps"]["right"] if k == Keys(run).clock]
+    starts = [m for m in starts if m["phase"] == "start"]
+    assert starts and all(m["followers"] == 1 for m in starts)
+    acks = {k for k, _, _ in usrpwd_run["taps"]["right"] if k.endswith("/ack")}
+    assert acks == {Keys(run).ack("follower-0")}
+
+
+def test_every_payload_on_the_wire_is_json_of_its_schema_not_pickle(usrpwd_run):
+    run = usrpwd_run["run"]
+    samples = usrpwd_run["taps"]["right"]
+    schemas = set()
+    for key, kind, payload in samples:
+        assert kind.endswith("PUT"), (key, kind)
+        assert not payload.startswith(b"\x80"), key  # the opcode that opens every pickle of protocol >= 2
+        assert payload[:1] == b"{", (key, payload[:40])  # a JSON object, nothing else
+        schema = schema_of(key)
+        msg = decode(payload, schema, run)  # UTF-8 JSON, valid against the schema of its key
+        assert msg == json.loads(payload)
+        schemas.add(schema)
+    # every kind of message of a run went by
+    assert schemas == {"leader_state", "transition", "clock", "follower_state", "ack", "gamma", "status",
+                       "link_counts"}
+
+
+def test_no_module_that_talks_over_zenoh_uses_pickle():
+    sources = [*sorted((REPO / "shared").glob("*.py")), *sorted((REPO / "nodes").glob("*.py")),
+               REPO / "swarm_cli" / "swarm_up.py"]
+    assert len(sources) > 8
+    for path in sources:
+        text = path.read_text()
+        assert not re.search(r"^\s*(import|from)\s+(c?pickle|dill|cloudpickle|marshal)\b", text, re.M), path
+        assert "allow_pickle=True" not in text, path
+
+
+# --- TLS, through swarm node processes with unchanged files ---------------------------------
+def _tls_config(certs: Path, listen: list[str], connect: list[str]) -> dict:
+    """A node's config: the TLS block of docs/zenoh/tls.json5 (as Zenoh reads it) with absolute
+    paths to the certificates made for this test, and this node's endpoints."""
+    doc = zenoh.Config.from_file(str(DOCS / "tls.json5"))
+    tls = json.loads(doc.get_json("transport/link/tls"))
+    assert tls["root_ca_certificate"] == "ca.pem" and tls["verify_name_on_connect"] is True
+    tls = {k: (str(certs / v) if isinstance(v, str) and v.endswith((".pem", ".key")) else v)
+           for k, v in tls.items() if v is not None}
+    return {"mode": "peer", "listen": {"endpoints": listen}, "connect": {"endpoints": connect},
+            "scouting": {"multicast": {"enabled": False}},
+            "transport": {"shared_memory": {"enabled": False}, "link": {"tls": tls}}}
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed: no certificates for TLS")
+def test_a_swarm_over_tls_completes_and_untrusted_or_plain_sessions_see_nothing(tmp_path):
+    certs, other = tmp_path / "certs", tmp_path / "other-ca"
+    for d in (certs, other):
+        res = subprocess.run(["sh", str(DOCS / "make-certs.sh"), str(d)], capture_output=True, text=True,
+                             timeout=120)
+        assert res.returncode == 0, res.stderr
+        assert {p.name for p in d.iterdir()} >= {"ca.pem", "server.pem", "server.key"}
+    port = free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    files = {}
+    for name, listen, connect in (("leader", [ep], []), ("node", ["tls/127.0.0.1:0"], [ep])):
+        files[name] = tmp_path / f"{name}.json5"
+        files[name].write_text(json.dumps(_tls_config(certs, listen, connect), indent=1))
+    untrusted = tmp_path / "untrusted.json5"
+    untrusted.write_text(json.dumps(_tls_config(other, ["tls/127.0.0.1:0"], [ep])))
+    run = f"tls{os.getpid()}"
+    table = f"flocking-{run}"
+    rec_path = tmp_path / f"{run}.mcap"
+    common = ["--run", run]
+    procs: dict[str, subprocess.Popen] = {}
+    taps: dict[str, Tap] = {}
+    try:
+        procs["leader"] = _node("leader", *common, "--zenoh-config", str(files["leader"]), "--table", table,
+                                "--create-table", "--episodes", str(EPISODES), "--steps", str(STEPS),
+                                "--wait-followers", "1", "--wait-nodes", "evaluator,recorder", "--eval-barrier", "1",
+                                cwd=tmp_path)
+        t_end = time.time() + 60
+        while not Path(f"/dev/shm/{table}").exists() and time.time() < t_end:
+            time.sleep(0.1)
+        time.sleep(0.5)  # the leader's session listens once its table is made
+        taps["trusted"] = Tap(run, SessionSpec(config_file=files["node"]))
+        taps["untrusted"] = Tap(run, SessionSpec(config_file=untrusted))
+        taps["plain"] = Tap(run, SessionSpec(connect=(f"tcp/127.0.0.1:{port}",)))
+        t_end = time.time() + 30
+        while taps["trusted"].peers() == 0 and time.time() < t_end:
+            time.sleep(0.1)
+        assert taps["trusted"].peers() >= 1, "a session with the right CA could not connect over TLS"
+        cfg = ["--zenoh-config", str(files["node"])]
+        procs["recorder"] = _node("recorder", *common, *cfg, "--node", "recorder", "--out", str(rec_path),
+                                  cwd=tmp_path)
+        procs["evaluator"] = _node("evaluator", *common, *cfg, "--node", "evaluator", "--table", table,
+                                   "--trajectories", "200", cwd=tmp_path)
+        procs["follower"] = _node("follower", *common, *cfg, "--node", "f0", "--table", table, "--episodes",
+                                  str(EPISODES), "--steps", str(STEPS), cwd=tmp_path)
+        outs = {}
+        for name in ("leader", "follower", "evaluator", "recorder"):
+            out, err = procs[name].communicate(timeout=300)
+            assert procs[name].returncode == 0, (name, err[-3000:])
+            outs[name] = _last_json(out)
+        lead, fol, ev, rec = outs["leader"], outs["follower"], outs["evaluator"], outs["recorder"]
+        assert lead["episodes"] == EPISODES and lead["tick_timeouts"] == 0
+        assert fol["ticks"] == EPISODES * (STEPS + 1) and fol["rejected"] == 0
+        assert [p["episode"] for p in ev["curve"]] == list(range(EPISODES + 1))
+        assert rec["rejected"] == 0 and rec["messages"] > 0
+        trusted = taps["trusted"].samples
+        k = Keys(run)
+        # connected before the first tick: the tap saw every broadcast of the leader, in JSON
+        assert len([1 for key, _, _ in trusted if key == k.leader_state]) == EPISODES * (STEPS + 1)
+        assert all(decode(p, schema_of(key), run) for key, _, p in trusted)
+        for name in ("untrusted", "plain"):
+            assert taps[name].samples == [] and taps[name].peers() == 0, name
+        assert not Path(f"/dev/shm/{table}").exists()
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                _stop(p, 10)
+        for t in taps.values():
+            t.close()
