@@ -1,7 +1,11 @@
-"""Seeded fault injection on the links of the swarm (issue 5, first part: the link model).
+"""Seeded fault injection on the links of the swarm (issue 5).
 
-A *link* is the path of one key expression from a publisher to its subscribers. A
-:class:`FaultyLink` decides, for every message offered to it, whether it is lost, how
+A *link* is the path of one key from its publisher to one receiving node. Faults are
+injected at the receiving end: :class:`ReceivingLinks` (used by ``nodes.common.Node.subscribe``,
+so every node and every subscription gets it) keeps one :class:`FaultyLink` per key
+received, faulted by the first matching rule of the configuration, and counts what each
+link offered, dropped, delivered, duplicated, reordered and delayed. A :class:`FaultyLink`
+decides, for every message offered to it, whether it is lost, how
 late it arrives, whether it is duplicated and whether it overtakes its predecessor:
 
 - **loss**: Bernoulli with probability ``loss``, or Gilbert–Elliott bursts (a two-state
@@ -18,9 +22,11 @@ Every draw comes from a ``numpy.random.Generator`` seeded by (seed, link name), 
 run repeats exactly. Each link counts what it injected and what it delivered.
 
 Links are chosen by key expression (``key = "flock/*/leader/state"``, with ``*`` for one
-segment and ``**`` for any) or by role pair (``link = "leader->follower"``). The
+segment and ``**`` for any) or by role pair (``link = "leader->follower"``, :data:`ROLE_PAIRS`),
+optionally only at some receivers (``receiver = "planner"`` or a glob of node names). The
 configuration is a TOML file, the ``FLOCK_FAULTS`` environment variable (a path or inline
-TOML), or flags; :func:`load_config` validates it and rejects unknown keys.
+TOML), or the ``--faults`` flag of ``swarm up`` and ``swarm node``; :func:`load_config`
+validates it, rejects unknown settings and key expressions that match no message key.
 """
 
 from __future__ import annotations
