@@ -74,6 +74,27 @@ def _stop(p: subprocess.Popen, timeout: float = 20) -> tuple[str, str]:
         return p.communicate()
 
 
+def test_a_config_file_is_used_unchanged_but_for_the_endpoints_given(tmp_path):
+    from shared.session import build_config, config_protocol, spec_from
+
+    cfg = tmp_path / "c.json5"
+    cfg.write_text('// a comment: JSON5\n{ mode: "peer", listen: { endpoints: ["tls/127.0.0.1:7999"] },\n'
+                   '  transport: { auth: { usrpwd: { user: "u", password: "p" } } } }\n')
+    spec = spec_from(config_file=cfg, env={})
+    assert spec.override == ()
+    c = build_config(spec)
+    assert json.loads(c.get_json("listen/endpoints")) == ["tls/127.0.0.1:7999"]
+    assert json.loads(c.get_json("transport/auth/usrpwd/user")) == "u"
+    spec = spec_from(connect="tls/127.0.0.1:7000", config_file=cfg, env={"FLOCK_ZENOH_LISTEN": "tls/127.0.0.1:0"})
+    assert set(spec.override) == {"listen", "connect"}
+    c = build_config(spec)
+    assert json.loads(c.get_json("listen/endpoints")) == ["tls/127.0.0.1:0"]
+    assert json.loads(c.get_json("connect/endpoints")) == ["tls/127.0.0.1:7000"]
+    assert json.loads(c.get_json("transport/auth/usrpwd/password")) == "p"  # the rest as it was
+    assert config_protocol(cfg) == "tls" and config_protocol(DOCS / "usrpwd.json5") == "tcp"
+    assert config_protocol(DOCS / "tls.json5") == "tls"
+
+
 # --- user/password, through swarm up --------------------------------------------------------
 @pytest.fixture(scope="module")
 def usrpwd_run(tmp_path_factory):
