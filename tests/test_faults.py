@@ -25,10 +25,10 @@ def test_bernoulli_loss_rate_within_binomial_bounds(p):
     n = 20_000
     link = FaultyLink("flock/r/leader/state", LinkFaults(loss=p), seed=3)
     got = _run(link, n)
-    lost = link.counters["lost"]
+    dropped = link.counters["dropped"]
     lo, hi = stats.binom.interval(0.9999, n, p)
-    assert lo <= lost <= hi
-    assert len(got) == n - lost == link.counters["delivered"]
+    assert lo <= dropped <= hi
+    assert len(got) == n - dropped == link.counters["delivered"]
 
 
 def test_same_seed_same_faults_and_other_seed_differs():
@@ -75,6 +75,16 @@ def test_reordering_and_duplication():
     assert len(got) == 5000 + link.counters["duplicated"] and link.counters["duplicated"] > 0
     inversions = sum(1 for i in range(len(got) - 1) if got[i] > got[i + 1])
     assert inversions > 0 and link.counters["reordered"] > 0
+
+
+def test_reordering_alone_lets_the_next_message_overtake():
+    link = FaultyLink("k", LinkFaults(reorder=0.2), seed=5)
+    got = [m for _, m in _run(link, 3000)]
+    assert sorted(got) == list(range(3000)) and link.counters["reordered"] > 0
+    overtaken = sum(1 for i in range(len(got) - 1) if got[i] > got[i + 1])
+    # a held message goes after its successor unless that one is held too (probability 0.2)
+    lo, hi = stats.binom.interval(0.9999, link.counters["reordered"], 0.8)
+    assert lo <= overtaken <= hi
 
 
 def test_key_expressions_and_role_pairs():
