@@ -57,7 +57,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="Save the table to this .npz file (atomically) every --checkpoint-every episodes, after the "
                         "last one and when the leader is stopped; --resume restores from it if the table is gone.")
     p.add_argument("--checkpoint-every", type=int, default=10,
-                   help="Episodes between two checkpoints (with --checkpoint).")
+                   help="Episodes between two checkpoints (with --checkpoint; default 10).")
     p.add_argument("--plan-barrier", action="store_true",
                    help="Lockstep: start episode e+1 only when a live planner has finished planning after episode e "
                         "(Algorithm 2's order; by default the planner runs concurrently and may skip episodes).")
