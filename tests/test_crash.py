@@ -196,9 +196,9 @@ def test_bad_recorder_options_fail_before_anything_starts(tmp_path, capsys):
 
 
 # --- the swarm, killed node by node -----------------------------------------------------------
-EPISODES, STEPS, RATE, DEADLINE = 100, 8, 40.0, 5.0
-"""100 episodes of 9 ticks at most 40 ticks/s: at least 22 s of flight, enough for the kills and
-restarts on a loaded 2-core machine (a restart takes 3-8 s there)."""
+EPISODES, STEPS, RATE, DEADLINE = 120, 8, 40.0, 5.0
+"""120 episodes of 9 ticks at most 40 ticks/s: at least 27 s of flight, enough for the kills and
+restarts on a loaded 2-core machine (a restart takes 3-8 s there; the leader is killed last)."""
 
 
 class Observer:
