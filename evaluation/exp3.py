@@ -45,6 +45,92 @@ def run_grid(qdp: str, learned: str, losses: list[float], latencies: list[int], 
     return rows
 
 
+LEARNING_CASES = (("lossless", None, "hold"), ("30% burst loss, hold", 0.3, "hold"),
+                  ("30% burst loss, dead-reckon", 0.3, "dead-reckon"))
+"""The learning part of Experiment III: F_Q(var) learned on a clean link, and under 30% Gilbert–Elliott
+burst loss of the leader's broadcast (mean burst 5 ticks) with each staleness strategy."""
+
+
+def learning_study(out_dir, followers: int, episodes: int, stride: int, seed: int = 0, groups: int = 5,
+                   burst: float = 5.0, say=None, should_stop=None) -> list[dict]:
+    """Learn F_Q(var) in M1 in every case of :data:`LEARNING_CASES` (evaluation.lossy_learning), saving
+    each run under ``out_dir/runs`` (reused when its settings match) and its curve; returns one row per
+    case with the final Γ_Ave, σ, the link's counts and the paired t-test against the lossless run."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from evaluation.gamma import Evaluator
+    from evaluation.lossy_learning import burst_faults, train_lossy
+    from swarm.params import M1
+    from swarm.policy import greedy
+    from swarm.trainer import LearnerConfig
+    from swarm_cli.storage import load_q, save_q
+
+    say = say or (lambda s: None)
+    out = Path(out_dir)
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    ev = Evaluator.build(M1)
+    cfg = LearnerConfig(algorithm="q", alpha="var", followers=followers, episodes=episodes, seed=seed)
+    finals, rows = {}, []
+    for name, loss, strategy in LEARNING_CASES:
+        settings = {"learner": cfg.to_dict(), "loss": loss, "burst": burst, "strategy": strategy, "groups": groups,
+                    "stride": stride, "fault_seed": seed}
+        path = out / "runs" / (name.replace("%", "").replace(",", "").replace(" ", "_") + ".npz")
+        meta = None
+        if path.exists():
+            q, meta = load_q(path)
+            if meta.get("settings") != settings:
+                say(f"[exp3] {name}: {path} has other settings; learning it again")
+                meta = None
+            else:
+                say(f"[exp3] {name}: reusing {path}")
+        if meta is None:
+            say(f"[exp3] learning F_Q(var), {name}: {followers:,} followers in {groups} groups, {episodes} episodes")
+            res = train_lossy(M1, cfg, ev, None if loss is None else burst_faults(loss, burst), strategy, groups,
+                              fault_seed=seed, stride=stride, progress=say, should_stop=should_stop, label=name)
+            if res.interrupted:
+                raise KeyboardInterrupt(f"stopped while learning '{name}'")
+            meta = {"kind": "learned", "name": f"F_Q(var), {name}", "settings": settings, "curve": res.curve,
+                    "link": res.link, "mean_staleness": res.mean_staleness, "seconds": res.seconds}
+            save_q(path, res.q, meta, force=True)
+            q = res.q
+        finals[name] = ev.gamma(greedy(q))
+        rows.append({"case": name, "gamma_ave": float(finals[name].mean()), "sigma": float(finals[name].std(ddof=1)),
+                     "offered": int(meta["link"].get("offered", 0)), "dropped": int(meta["link"].get("dropped", 0)),
+                     "mean_staleness": float(meta["mean_staleness"]), "curve": meta["curve"],
+                     "seconds": float(meta["seconds"])})
+    clean = finals[LEARNING_CASES[0][0]]
+    for r in rows:
+        if r["case"] == LEARNING_CASES[0][0]:
+            r["t"], r["p"] = 0.0, 1.0
+        else:
+            t = stats.ttest_rel(finals[r["case"]], clean)
+            r["t"], r["p"] = float(t.statistic), float(t.pvalue)
+        r["drop_rate"] = r["dropped"] / r["offered"] if r["offered"] else 0.0
+    np.savez(out / "runs" / "learning_gammas.npz", **{r["case"]: finals[r["case"]] for r in rows})
+    return rows
+
+
+def learning_markdown(rows: list[dict]) -> str:
+    out = ["| F_Q(var) learned with | Γ_Ave after the last episode | σ | broadcasts lost | mean staleness [ticks] | "
+           "paired t vs lossless | p |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['case']} | {r['gamma_ave']:.3f} | {r['sigma']:.3f} | {r['dropped']:,} of {r['offered']:,} "
+                   f"({100 * r['drop_rate']:.1f}%) | {r['mean_staleness']:.2f} | {r['t']:.2f} | {r['p']:.2E} |")
+    return "\n".join(out) + "\n"
+
+
+def learning_figure(rows: list[dict], path) -> None:
+    import numpy as np
+
+    from evaluation.plots import learning_curve_figure
+
+    curves = {r["case"]: (np.array([p["episode"] for p in r["curve"]]), np.array([p["gamma_ave"] for p in r["curve"]]))
+              for r in rows}
+    learning_curve_figure(curves, path, title="Experiment III: F_Q(var) learned through a lossy leader link (M1)")
+
+
 def markdown(rows: list[dict]) -> str:
     out = ["| policy | strategy | loss | latency | Γ_Ave | σ | mean staleness | paired t vs lossless | p |",
            "|---|---|---|---|---|---|---|---|---|"]

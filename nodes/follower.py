@@ -64,7 +64,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     table = attach_table(args.table, args.run, args.attach_timeout)
     tr = Trainer(model, cfg, q=table.q)
     batch = FollowerBatch(tr, np.arange(args.first_id, args.first_id + args.count), table.flat)
-    from swarm.staleness import dead_reckon, nominal_rows
+    from swarm.staleness import believe, nominal_rows
 
     # The leader's broadcast: every tick is acted on, but its content goes through this link
     # (clean unless a rule matches), driven here rather than in Node.subscribe
@@ -103,10 +103,7 @@ def run_from_args(args: argparse.Namespace) -> int:
                         newest = m
                 for c, v in link.counters.items():
                     node.counters[f"link_{c}"] = v
-        stale = k - newest["tick"]
-        est = (newest["x"], newest["y"], newest["psi"], newest["roll"], newest["command"])
-        if stale > 0 and args.staleness == "dead-reckon":
-            est = dead_reckon(*est, stale, rows, model.g, model.speed_mean)
+        est, stale = believe(newest, k, args.staleness, rows, model.g, model.speed_mean)
         node.counters["staleness_sum"] += stale
         n_up = batch.step(k, est[0], est[1], est[2], int(est[3]), int(est[4]))
         updates += n_up

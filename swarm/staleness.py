@@ -40,3 +40,19 @@ def dead_reckon_ref(x: float, y: float, psi: float, q: int, c: int, steps: int, 
         x, y, psi = fly_ref(x, y, psi, s_mean, 0.0, 0.0, 0.0, rows[q, c], g)
         q, c = q + c - 1, 1
     return x, y, psi, q, c
+
+
+def believe(newest: dict, tick: int, strategy: str, rows: np.ndarray, g: float,
+            s_mean: float) -> tuple[tuple[float, float, float, int, int], int]:
+    """The leader state a follower acts on at ``tick``, from the newest broadcast it holds
+    (a dict with tick, x, y, psi, roll, command), and how many ticks old that broadcast is.
+
+    Shared by the follower node and the in-process lossy learner
+    (:mod:`evaluation.lossy_learning`), so that both believe exactly the same thing."""
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {sorted(STRATEGIES)}, got {strategy!r}")
+    stale = tick - int(newest["tick"])
+    est = (float(newest["x"]), float(newest["y"]), float(newest["psi"]), int(newest["roll"]), int(newest["command"]))
+    if stale > 0 and strategy == "dead-reckon":
+        est = dead_reckon(*est, stale, rows, g, s_mean)
+    return (float(est[0]), float(est[1]), float(est[2]), int(est[3]), int(est[4])), stale

@@ -325,7 +325,9 @@ def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, as_js
     \b
     exp3: (in process, from exp1's results) F_DP(6) and F_Q(var) flown with the
           leader's broadcast lost (0..50%) and late (0..5 ticks), holding or
-          dead-reckoning the newest state; paired t-tests against lossless.
+          dead-reckoning the newest state; paired t-tests against lossless. Then
+          F_Q(var) learned anew (50,000 followers x 1000 episodes) on a clean
+          link and under 30% burst loss, with learning curves.
     exp1: F_DP(1..100); F_Q(0.1), F_Q(0.8), F_Q(var) with 50,000 followers x 1000
           episodes; F_DQ50 and F_DQ200 for each α; every t-test against F_DP(6);
           Tables 4.2-4.6, Figures 4.5, 4.7-4.13, 4.21, 4.22.
@@ -372,8 +374,25 @@ def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, as_js
             w.writeheader()
             w.writerows(rows)
         click.echo(md)
+        from evaluation.exp3 import learning_figure, learning_markdown, learning_study
+
+        followers, n_ep, every = (5_000, 40, 2) if quick else (50_000, 1000, 10)
+        with StopFlag() as stop:
+            try:
+                learning = learning_study(out, followers, episodes or n_ep, stride or every, seed, say=progress,
+                                          should_stop=lambda: stop.stop)
+            except KeyboardInterrupt as exc:
+                progress(f"interrupted: {exc}; the finished runs are kept in {out / 'runs'}")
+                sys.exit(130)
+        md2 = learning_markdown(learning)
+        (out / "tables" / "exp3_learning.md").write_text(md2)
+        (out / "figures").mkdir(exist_ok=True)
+        learning_figure(learning, out / "figures" / "exp3_learning_curves.png")
+        click.echo(md2)
+        progress(f"tables in {out / 'tables'}, figures in {out / 'figures'}")
         if as_json:
-            emit_json({"experiment": "exp3", "rows": rows})
+            emit_json({"experiment": "exp3", "rows": rows,
+                       "learning": [{k: v for k, v in r.items() if k != "curve"} for r in learning]})
         return
     with StopFlag() as stop:
         try:

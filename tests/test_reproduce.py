@@ -47,9 +47,15 @@ def test_a_rerun_reuses_finished_runs_and_exp2_exp3_follow(out):
     assert r.returncode == 0, r.stderr[-3000:]
     assert {f"table_{n}.md" for n in ("4_7", "4_8", "4_9", "4_10", "4_11")} <= {
         p.name for p in (d / "exp2" / "tables").iterdir()}
-    r = _swarm("reproduce", "exp3", "--quick", "--out", str(d), "--json")
+    r = _swarm("reproduce", "exp3", "--quick", "--episodes", "3", "--out", str(d), "--json")
     assert r.returncode == 0, r.stderr[-3000:]
-    rows = json.loads(r.stdout.strip().splitlines()[-1])["rows"]
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    rows = summary["rows"]
+    learning = {x["case"]: x for x in summary["learning"]}
+    assert set(learning) == {"lossless", "30% burst loss, hold", "30% burst loss, dead-reckon"}
+    assert learning["lossless"]["dropped"] == 0 and learning["30% burst loss, hold"]["dropped"] > 0
+    assert (d / "exp3" / "figures" / "exp3_learning_curves.png").stat().st_size > 0
+    assert "30% burst loss, hold" in (d / "exp3" / "tables" / "exp3_learning.md").read_text()
     assert len(rows) == 2 * 2 * 2 * 2  # policies × strategies × losses × latencies
     clean = {(x["policy"], x["strategy"]): x["gamma_ave"] for x in rows if x["loss"] == 0 and x["latency"] == 0}
     assert clean[("F_DP(6)", "hold")] == clean[("F_DP(6)", "dead-reckon")]
