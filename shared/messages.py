@@ -22,6 +22,7 @@ import functools
 import json
 import math
 import re
+from collections.abc import Callable
 from typing import Any
 
 VERSION = 1
@@ -174,6 +175,118 @@ def _check(value: Any, spec: dict[str, Any], path: str) -> None:
             raise MessageError(f"{path}: {value} above {spec['maximum']}")
 
 
+class _Bad(Exception):
+    """A failed check inside a compiled validator: the path below the failing node, and why."""
+
+    def __init__(self, sub: str, why: str):
+        self.sub, self.why = sub, why
+
+
+def _compile(spec: dict[str, Any]) -> Callable[[Any], None]:
+    """The checks of :func:`_check` for ``spec``, resolved once into closures (the hot path of every
+    received message). Raises :class:`_Bad`; :func:`_check` stays the plain reference, and the tests
+    check that both accept and reject the same messages with the same words."""
+    t = spec.get("type")
+    lo, hi = spec.get("minimum"), spec.get("maximum")
+
+    def bounds(value: Any) -> None:
+        if lo is not None and value < lo:
+            raise _Bad("", f"{value} below {lo}")
+        if hi is not None and value > hi:
+            raise _Bad("", f"{value} above {hi}")
+
+    if t == "integer":
+        def check(value: Any) -> None:
+            if value.__class__ is not int and (isinstance(value, bool) or not isinstance(value, int)):
+                raise _Bad("", f"expected an integer, got {type(value).__name__}")
+            bounds(value)
+    elif t == "number":
+        def check(value: Any) -> None:
+            c = value.__class__
+            if c is not float and c is not int and (isinstance(value, bool) or not isinstance(value, (int, float))):
+                raise _Bad("", f"expected a number, got {type(value).__name__}")
+            if not math.isfinite(value):
+                raise _Bad("", "not finite")
+            bounds(value)
+    elif t == "string":
+        enum, pat, maxlen = spec.get("enum"), spec.get("pattern"), spec.get("maxLength")
+        rx = _pattern(pat) if pat is not None else None
+
+        def check(value: Any) -> None:
+            if not isinstance(value, str):
+                raise _Bad("", "expected a string")
+            if enum is not None and value not in enum:
+                raise _Bad("", f"{value!r} is not one of {enum}")
+            if rx is not None and not rx.fullmatch(value):
+                raise _Bad("", f"{value!r} does not match {pat}")
+            if maxlen is not None and len(value) > maxlen:
+                raise _Bad("", f"longer than {maxlen} characters")
+    elif t == "boolean":
+        def check(value: Any) -> None:
+            if not isinstance(value, bool):
+                raise _Bad("", "expected a boolean")
+    elif t == "array":
+        item, max_items = _compile(spec["items"]), spec.get("maxItems")
+
+        def check(value: Any) -> None:
+            if not isinstance(value, list):
+                raise _Bad("", "expected an array")
+            if max_items is not None and len(value) > max_items:
+                raise _Bad("", f"more than {max_items} items")
+            for i, v in enumerate(value):
+                try:
+                    item(v)
+                except _Bad as b:
+                    raise _Bad(f"[{i}]{b.sub}", b.why) from None
+    elif t == "object" and "properties" in spec:
+        fns = {k: _compile(v) for k, v in spec["properties"].items()}
+        required = tuple(spec.get("required", ()))
+        closed = spec.get("additionalProperties") is False
+
+        def check(value: Any) -> None:
+            if not isinstance(value, dict):
+                raise _Bad("", "expected an object")
+            missing = [k for k in required if k not in value]
+            if missing:
+                raise _Bad("", f"missing {missing}")
+            if closed:
+                extra = [k for k in value if k not in fns]
+                if extra:
+                    raise _Bad("", f"unknown fields {extra}")
+            for k, v in value.items():
+                fn = fns.get(k)
+                if fn is not None:
+                    try:
+                        fn(v)
+                    except _Bad as b:
+                        raise _Bad(f".{k}{b.sub}", b.why) from None
+    elif t == "object":
+        values = spec.get("additionalProperties")
+        each = _compile(values) if isinstance(values, dict) else None
+
+        def check(value: Any) -> None:
+            if not isinstance(value, dict):
+                raise _Bad("", "expected an object")
+            if each is None:
+                return
+            for k, v in value.items():
+                if not isinstance(k, str) or len(k) > 64:
+                    raise _Bad("", "bad key")
+                try:
+                    each(v)
+                except _Bad as b:
+                    raise _Bad(f".{k}{b.sub}", b.why) from None
+    else:  # no type: anything goes, as in _check
+        def check(value: Any) -> None:
+            return None
+    return check
+
+
+@functools.cache
+def _validator(schema: str) -> Callable[[Any], None]:
+    return _compile(SCHEMAS[schema])
+
+
 def validate(obj: Any, schema: str, run: str | None = None) -> dict[str, Any]:
     """Check a decoded object against ``schema`` (and the run id); returns it."""
     if schema not in SCHEMAS:
@@ -186,7 +299,10 @@ def validate(obj: Any, schema: str, run: str | None = None) -> dict[str, Any]:
         raise MessageError(f"unknown schema version {obj.get('v')!r} (this node reads {VERSION})")
     if run is not None and obj.get("run") != run:
         raise MessageError(f"foreign run id {obj.get('run')!r}")
-    _check(obj, SCHEMAS[schema], schema)
+    try:
+        _validator(schema)(obj)
+    except _Bad as b:
+        raise MessageError(f"{schema}{b.sub}: {b.why}") from None
     return obj
 
 

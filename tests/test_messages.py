@@ -127,3 +127,38 @@ def test_keys_name_their_schema_and_node():
         k.follower_state("a/b")
     with pytest.raises(ValueError):
         schema_of("other/run/x")
+
+
+def _verdict(fn):
+    try:
+        fn()
+    except MessageError as exc:
+        return str(exc)
+    return None
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.sampled_from(sorted(VALID)), st.data())
+def test_the_compiled_validator_agrees_with_the_plain_reference(schema, data):
+    """shared.messages compiles each schema into closures for speed; the recursive _check is its
+    plain reference. On valid and mutated messages both accept the same and say the same words."""
+    from shared.messages import _check
+
+    msg = {"schema": schema, "v": VERSION, "run": RUN, **VALID[schema]}
+    for _ in range(data.draw(st.integers(0, 2))):
+        key = data.draw(st.sampled_from(sorted(msg) + ["extra"]))
+        msg[key] = data.draw(json_values)
+    if msg.get("schema") != schema or msg.get("v") != VERSION or msg.get("run") != RUN:
+        return  # rejected before the schema is looked at, by both
+    from shared.messages import validate
+
+    assert _verdict(lambda: validate(msg, schema, RUN)) == _verdict(lambda: _check(msg, SCHEMAS[schema], schema))
+
+
+def test_the_compiled_validator_rejects_what_the_reference_rejects():
+    from shared.messages import _check, validate
+
+    good = {"schema": "leader_state", "v": VERSION, "run": RUN, **VALID["leader_state"]}
+    for bad in ({**good, "roll": 7}, {**good, "x": "1"}, {**good, "tick": True}, {**good, "more": 1}):
+        ours = _verdict(lambda b=bad: validate(b, "leader_state", RUN))
+        assert ours is not None and ours == _verdict(lambda b=bad: _check(b, SCHEMAS["leader_state"], "leader_state"))
