@@ -23,7 +23,7 @@ from pathlib import Path
 from swarm.params import model_by_name
 from swarm.trainer import LEADER, LearnerConfig, Trainer
 
-from .common import Node, add_common, add_model_args
+from .common import Node, add_common, add_model_args, load_faults
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -108,6 +108,7 @@ def check_args(args: argparse.Namespace) -> None:
             bad(f"--checkpoint: no such directory {str(ck.parent)!r}")
         if ck.is_dir():
             bad(f"--checkpoint: {str(ck)!r} is a directory")
+    load_faults(getattr(args, "faults", None))  # a bad one ends the process here, with a clear message
 
 
 def open_table(name: str, run: str, *, create: bool, resume: bool, checkpoint: str | None):
@@ -163,7 +164,14 @@ def run_from_args(args: argparse.Namespace) -> int:
             raise SystemExit(f"swarm node leader: {exc}") from None
         if args.resume:
             print(f"[leader] resuming run {args.run} at episode {first} ({how} table {args.table})", file=sys.stderr)
-    node = Node(args, "leader")
+    try:
+        node = Node(args, "leader")
+    except BaseException:
+        if table is not None:
+            table.close()
+            if how in ("created", "restored"):  # never remove the table of a run in progress
+                table.unlink()
+        raise
     followers = node.watch_alive("follower")
     others = {r: node.watch_alive(r) for r in filter(None, args.wait_nodes.split(","))}
     acks: dict[tuple[int, int], set[str]] = {}

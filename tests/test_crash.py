@@ -173,6 +173,7 @@ def _leader_args(*argv: str) -> argparse.Namespace:
     (["--table", "bad/name", "--create-table"], "invalid shared-memory name"),
     (["--episodes", "0"], "--episodes"),
     (["--model", "M9"], "unknown model"),
+    (["--table", "flocking-badopts", "--create-table", "--faults", "loss = 2"], "bad fault configuration"),
 ])
 def test_bad_leader_options_fail_before_anything_starts(argv, message):
     from nodes import leader
