@@ -216,13 +216,14 @@ def test_node_subscriptions_go_through_the_faulty_links():
         node.subscribe(k.acks, "ack")
         node.subscribe(k.gamma, "gamma")
         pub = pub_sess.declare_publisher(k.ack("f0"), congestion_control=zenoh.CongestionControl.BLOCK)
-        t_end = time.time() + 10
-        while not pub.matching_status.matching and time.time() < t_end:
+        gpub = pub_sess.declare_publisher(k.gamma, congestion_control=zenoh.CongestionControl.BLOCK)
+        t_end = time.time() + 10  # both routes up (under load one can lag the other)
+        while not (pub.matching_status.matching and gpub.matching_status.matching) and time.time() < t_end:
             time.sleep(0.02)
         n = 400
         for t in range(n):
             pub.put(encode("ack", run, node="f0", episode=0, tick=t, followers=1, learning=1))
-        pub_sess.put(k.gamma, encode("gamma", run, node="ev", episode=0, gamma_ave=1.0, sigma=1.0, n=10))
+        gpub.put(encode("gamma", run, node="ev", episode=0, gamma_ave=1.0, sigma=1.0, n=10))
         got = []
         t_end = time.time() + 10
         while time.time() < t_end:
