@@ -131,6 +131,26 @@ def learning_figure(rows: list[dict], path) -> None:
     learning_curve_figure(curves, path, title="Experiment III: F_Q(var) learned through a lossy leader link (M1)")
 
 
+def grid_figure(rows: list[dict], path) -> None:
+    """Γ_Ave against the loss rate, one line per latency, one panel per (policy, strategy)."""
+    from evaluation.plots import GAMMA_LABEL, _save, plt
+
+    panels = sorted({(r["policy"], r["strategy"]) for r in rows})
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.6), sharey=True, squeeze=False)
+    for ax, (pol, strat) in zip(axes[0], panels, strict=True):
+        sel = [r for r in rows if r["policy"] == pol and r["strategy"] == strat]
+        for lat in sorted({r["latency"] for r in sel}):
+            pts = sorted((r["loss"], r["gamma_ave"]) for r in sel if r["latency"] == lat)
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", lw=1.2, label=f"latency {lat}")
+        ax.set_title(f"{pol}, {strat}", fontsize=10)
+        ax.set_xlabel("leader → follower loss [–]")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel(GAMMA_LABEL)
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle("Experiment III: Γ_Ave with a lossy, late leader broadcast (M1)", fontsize=11)
+    _save(fig, path)
+
+
 def markdown(rows: list[dict]) -> str:
     out = ["| policy | strategy | loss | latency | Γ_Ave | σ | mean staleness | paired t vs lossless | p |",
            "|---|---|---|---|---|---|---|---|---|"]

@@ -374,7 +374,10 @@ def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, as_js
             w.writeheader()
             w.writerows(rows)
         click.echo(md)
-        from evaluation.exp3 import learning_figure, learning_markdown, learning_study
+        from evaluation.exp3 import grid_figure, learning_figure, learning_markdown, learning_study
+
+        (out / "figures").mkdir(exist_ok=True)
+        grid_figure(rows, out / "figures" / "exp3_lossy_links.png")
 
         followers, n_ep, every = (5_000, 40, 2) if quick else (50_000, 1000, 10)
         with StopFlag() as stop:
@@ -386,7 +389,6 @@ def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, as_js
                 sys.exit(130)
         md2 = learning_markdown(learning)
         (out / "tables" / "exp3_learning.md").write_text(md2)
-        (out / "figures").mkdir(exist_ok=True)
         learning_figure(learning, out / "figures" / "exp3_learning_curves.png")
         click.echo(md2)
         progress(f"tables in {out / 'tables'}, figures in {out / 'figures'}")

@@ -55,6 +55,7 @@ def test_a_rerun_reuses_finished_runs_and_exp2_exp3_follow(out):
     assert set(learning) == {"lossless", "30% burst loss, hold", "30% burst loss, dead-reckon"}
     assert learning["lossless"]["dropped"] == 0 and learning["30% burst loss, hold"]["dropped"] > 0
     assert (d / "exp3" / "figures" / "exp3_learning_curves.png").stat().st_size > 0
+    assert (d / "exp3" / "figures" / "exp3_lossy_links.png").stat().st_size > 0
     assert "30% burst loss, hold" in (d / "exp3" / "tables" / "exp3_learning.md").read_text()
     assert len(rows) == 2 * 2 * 2 * 2  # policies × strategies × losses × latencies
     clean = {(x["policy"], x["strategy"]): x["gamma_ave"] for x in rows if x["loss"] == 0 and x["latency"] == 0}
