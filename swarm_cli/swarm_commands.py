@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -27,7 +28,16 @@ def node(role, node_args):
     parser = argparse.ArgumentParser(prog=f"swarm node {role}", description=(mod.__doc__ or "").strip())
     mod.add_arguments(parser)
     args = parser.parse_args(list(node_args))
-    sys.exit(mod.run_from_args(args))
+    try:
+        code = mod.run_from_args(args)
+    except (ValueError, OSError) as exc:
+        # bad values (a run id, a budget, an unwritable path, ...) end with one clear line and
+        # exit status 2; FLOCK_DEBUG=1 shows the traceback
+        if os.environ.get("FLOCK_DEBUG"):
+            raise
+        print(f"swarm node {role}: error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    sys.exit(code)
 
 
 @click.command()
