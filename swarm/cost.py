@@ -7,7 +7,7 @@ import math
 import numba as nb
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def g(z1, z2, z3, b1, b2, beta):
     """(3.7): g(z) = max{d, b1|z3| / (π(1 + βd))}, d = max{b1 − ρ, 0, ρ − b2} (3.8), ρ (3.10)."""
     rho = math.sqrt(z1 * z1 + z2 * z2)

@@ -24,7 +24,8 @@ import numba as nb
 import numpy as np
 
 from .cost import g as cost_g
-from .grid import N_ACT, N_PSI, N_ROLL, N_X, X_HALF, pos_index, psi_index, roll_index, wrap_angle
+from .grid import N_ACT, N_PSI, N_ROLL, N_X, X_HALF, mod_two_pi, pos_index, psi_index, roll_index, wrap_angle
+from .intrinsics import prefetch
 from .peng import row_min, update
 from .rng import normal, uniform
 from .state import absolute
@@ -36,22 +37,22 @@ SLOTS_PER_STEP = 4
 """Counters reserved per (agent, step) in each random stream."""
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def sector_of(psi):
     """Heading sector (0..9) of an absolute heading, 36° wide, counted from 0 rad."""
-    a = psi % (2.0 * math.pi)
+    a = mod_two_pi(psi)
     j = int(a / (2.0 * math.pi / SECTORS))
     return j if j < SECTORS else SECTORS - 1
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def state_row(z1, z2, z3, p, q, c):
     """Flat offset of the row of 3 action values for the cell of z (public table layout)."""
     s = ((((pos_index(z1) * N_X + pos_index(z2)) * N_PSI + psi_index(z3)) * N_ROLL + p) * N_ROLL + q) * N_ACT + c
     return s * N_ACT
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def action_range(p):
     """Valid relative actions lo..hi at roll index p (the U(r) mask)."""
     lo = 1 if p == 0 else 0
@@ -59,19 +60,21 @@ def action_range(p):
     return lo, hi
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def greedy_action(q, row, lo, hi):
-    """argmin over lo..hi, ties broken hold, −15°, +15° (swarm.grid.TIE_ORDER)."""
-    best = 1
-    bv = q[row + 1]
-    for a in (0, 2):
-        if a < lo or a > hi:
-            continue
-        v = q[row + a]
-        if v < bv:
-            bv = v
-            best = a
-    return best
+    """argmin over lo..hi, ties broken hold, −15°, +15° (swarm.grid.TIE_ORDER).
+
+    Hold wins unless −15° (if valid) is strictly lower, and that winner unless +15° (if
+    valid) is strictly lower still; the whole row is read and the choice is made by selects.
+    """
+    ur = np.uint64(row)
+    v0 = q[ur]
+    v1 = q[ur + np.uint64(1)]
+    v2 = q[ur + np.uint64(2)]
+    c0 = (lo == 0) & (v0 < v1)
+    best = 0 if c0 else 1
+    bv = v0 if c0 else v1
+    return 2 if (hi == 2) & (v2 < bv) else best
 
 
 @nb.njit(cache=True)
@@ -148,7 +151,7 @@ def draw_start(f, key_u, steps, start_lo, start_hi):
     return z1, z2, z3, p
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def epsilon_greedy(qt, row, lo, hi, key_u, ctr, epsilon):
     """ε-greedy choice over the valid actions lo..hi, from the counters ctr and ctr + 1."""
     if uniform(key_u, ctr) < epsilon:
@@ -157,10 +160,9 @@ def epsilon_greedy(qt, row, lo, hi, key_u, ctr, epsilon):
     return greedy_action(qt, row, lo, hi)
 
 
-@nb.njit(cache=True)
-def true_step(x, y, psi, p, a, key_u, key_n, ctr, disturbed, disp, t_end, end_roll, s0, inv_ds, eta0, g, s_mean,
-              s_sd, eta_mean, eta_sd, n_bank):
-    """One step of the true stochastic model (3.5) with this step's draws: (x', y', ψ', φ' at the end)."""
+@nb.njit(cache=True, inline="always")
+def step_draws(key_u, key_n, ctr, disturbed, s_mean, s_sd, eta_mean, eta_sd, n_bank):
+    """The true model's draws of one step at counter ``ctr``: bank trajectory i, airspeed s, η."""
     i = int(uniform(key_u, ctr + 2) * n_bank)
     s = s_mean + s_sd * normal(key_n, ctr)
     ex = 0.0
@@ -170,81 +172,185 @@ def true_step(x, y, psi, p, a, key_u, key_n, ctr, disturbed, disp, t_end, end_ro
         ex = eta_mean[0] + eta_sd * normal(key_n, ctr + 1)
         ey = eta_mean[1] + eta_sd * normal(key_n, ctr + 2)
         ep = eta_mean[2] + eta_sd * normal(key_n, ctr + 3)
+    return i, s, ex, ey, ep
+
+
+@nb.njit(cache=True, inline="always")
+def true_step(x, y, psi, p, a, key_u, key_n, ctr, disturbed, disp, t_end, end_roll, s0, inv_ds, eta0, g, s_mean,
+              s_sd, eta_mean, eta_sd, n_bank):
+    """One step of the true stochastic model (3.5) with this step's draws: (x', y', ψ', φ' at the end)."""
+    i, s, ex, ey, ep = step_draws(key_u, key_n, ctr, disturbed, s_mean, s_sd, eta_mean, eta_sd, n_bank)
     x2, y2, psi2 = table_step(x, y, psi, s, ex, ey, ep, p, a, i, disp, t_end, s0, inv_ds, eta0, g)
     return x2, y2, psi2, end_roll[p, a, i]
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, inline="always")
+def _prefetch_disp(dflat, p, lo, hi, i, s, s0, inv_ds, n_bank, n_speed):
+    """Prefetch the two speed nodes of disp[p, a, i] that table_step will read, for every valid a."""
+    k = int(math.floor((s - s0) * inv_ds))
+    k = 0 if k < 0 else k
+    k = n_speed - 2 if k > n_speed - 2 else k
+    for a in range(lo, hi + 1):
+        off = (((p * N_ACT + a) * n_bank + i) * n_speed + k) * 4
+        prefetch(dflat, off)
+        prefetch(dflat, off + 7)
+
+
+# columns of a group's per-follower state in follower_episodes
+_X, _Y, _PSI, _S, _EX, _EY, _EP, _COST = range(8)            # float: pose, next step's draws, pending cost
+_P, _ROW, _LO, _HI, _PROW, _PA, _PLO, _PHI, _I, _PEND, _NTR = range(11)  # int
+_NONE, _LEARN, _LEARN_LAST = 0, 1, 2                          # pending update of the previous step
+
+
+@nb.njit(cache=True, parallel=True, error_model="numpy")
 def follower_episodes(qt, f0, f1, key_u, key_n, steps, leader, use_model, disp, t_end, end_roll, s0, inv_ds,
                       eta0, g, s_mean, s_sd, eta_mean, eta_sd, n_bank, sub, counts, kind, b1, b2, beta, gamma, lam,
                       epsilon, mode, alpha_static, rho, power, floor, trace_len, exit_update, start_lo, start_hi,
-                      record, stats):
+                      width, record, stats):
     """Followers f0..f1−1 each fly and learn one episode against ``leader`` (Hogwild on ``qt``).
+
+    Followers go in groups of ``width`` (f0, f0 + width, …), in parallel over groups. Within a
+    group they advance in lockstep, tick by tick, exactly as :func:`swarm.lockstep.tick` moves a
+    batch: at tick k each follower in turn makes the TD update of its step k − 1 (with g(z_k)),
+    then chooses r_k ε-greedily and flies. Between computing z_k and using it, a follower
+    prefetches the table row of z_k (and, on the true model, the transition-table entries of
+    its next step), so the group's random table reads overlap instead of following each other.
+    ``width`` 1 is one follower after the other, the order of the first version of this kernel.
 
     ``record`` (n_rec, steps, 9) receives (x, y, ψ, p, a, x', y', ψ', φ') of the first n_rec
     followers for model learning (NaN where a follower no longer flies). Followers start uniformly
     over X² when ``start_hi < 0``, else uniformly over start_lo ≤ ρ ≤ start_hi (swarm.starts).
-    ``stats`` (f1 − f0, 3)
-    receives per follower: updates made, steps flown, summed cost.
+    ``stats`` (f1 − f0, 3) receives per follower: updates made, steps flown, summed cost.
     """
     n_rec = record.shape[0]
-    lq = leader[:, 3]
-    lc = leader[:, 4]
+    width = max(width, 1)
+    n_groups = (f1 - f0 + width - 1) // width
     cl = np.cos(leader[:, 2])
     sl = np.sin(leader[:, 2])
     disturbed = eta_sd > 0.0 or eta_mean[0] != 0.0 or eta_mean[1] != 0.0 or eta_mean[2] != 0.0
-    for f in nb.prange(f0, f1):
-        trace = np.empty(trace_len, dtype=np.int64)
-        n_tr = 0
-        z1, z2, z3, p = draw_start(f, key_u, steps, start_lo, start_hi)
-        x, y, psi = absolute(z1, z2, z3, leader[0, 0], leader[0, 1], leader[0, 2])
-        n_up = 0
-        n_fly = 0
-        total = 0.0
-        if f - f0 < n_rec:
-            for k in range(steps):
-                record[f - f0, k, 0] = np.nan
-        row = state_row(z1, z2, z3, p, int(lq[0]), int(lc[0]))
-        lo, hi = action_range(p)
-        for k in range(steps):
-            ctr = (f * (steps + 1) + k) * SLOTS_PER_STEP
-            a = epsilon_greedy(qt, row, lo, hi, key_u, ctr, epsilon)
-            x0, y0, psi0, p0 = x, y, psi, p
-            if use_model:
-                x, y, psi, p = model_step(x, y, psi, p, a, sub, counts, uniform(key_u, ctr + 2), kind)
-                phi_end = 0.0
-            else:
-                x, y, psi, phi_end = true_step(x, y, psi, p, a, key_u, key_n, ctr, disturbed, disp, t_end, end_roll,
-                                               s0, inv_ds, eta0, g, s_mean, s_sd, eta_mean, eta_sd, n_bank)
-                p = p + a - 1
-            n_fly += 1
+    n_speed = disp.shape[3]
+    dflat = disp.reshape(-1)
+    roll_of = np.empty(sub.shape[:4], dtype=np.int64)  # the learned models' end-roll indices (3.25)
+    for p in range(sub.shape[0]):
+        for a in range(sub.shape[1]):
+            for j in range(sub.shape[2]):
+                for m in range(sub.shape[3]):
+                    roll_of[p, a, j, m] = roll_index(sub[p, a, j, m, 3])
+    n_keep = sub.shape[3]
+    lq0 = int(leader[0, 3])
+    lc0 = int(leader[0, 4])
+    for grp in nb.prange(n_groups):
+        g0 = f0 + grp * width
+        n = min(width, f1 - g0)
+        xs = np.empty((n, 8))
+        ints = np.zeros((n, 11), dtype=np.int64)
+        active = np.ones(n, dtype=np.bool_)
+        traces = np.empty((n, trace_len), dtype=np.int64)
+        for j in range(n):
+            f = g0 + j
+            z1, z2, z3, p = draw_start(f, key_u, steps, start_lo, start_hi)
+            xs[j, _X], xs[j, _Y], xs[j, _PSI] = absolute(z1, z2, z3, leader[0, 0], leader[0, 1], leader[0, 2])
+            row = state_row(z1, z2, z3, p, lq0, lc0)
+            prefetch(qt, row)
+            prefetch(qt, row + 2)  # a row may straddle two cache lines
+            lo, hi = action_range(p)
+            ints[j, _P], ints[j, _ROW], ints[j, _LO], ints[j, _HI] = p, row, lo, hi
+            if not use_model:
+                i, s, ex, ey, ep = step_draws(key_u, key_n, f * (steps + 1) * SLOTS_PER_STEP, disturbed, s_mean,
+                                              s_sd, eta_mean, eta_sd, n_bank)
+                ints[j, _I] = i
+                xs[j, _S], xs[j, _EX], xs[j, _EY], xs[j, _EP] = s, ex, ey, ep
+                _prefetch_disp(dflat, p, lo, hi, i, s, s0, inv_ds, n_bank, n_speed)
+            stats[f - f0, 0] = 0.0
+            stats[f - f0, 1] = 0.0
+            stats[f - f0, 2] = 0.0
             if f - f0 < n_rec:
-                r = record[f - f0, k]
-                r[0], r[1], r[2], r[3], r[4] = x0, y0, psi0, p0, a
-                r[5], r[6], r[7], r[8] = x, y, psi, phi_end
-            dx = x - leader[k + 1, 0]
-            dy = y - leader[k + 1, 1]
-            n1 = cl[k + 1] * dx + sl[k + 1] * dy
-            n2 = -sl[k + 1] * dx + cl[k + 1] * dy
-            n3 = wrap_angle(psi - leader[k + 1, 2])
-            cost = cost_g(n1, n2, n3, b1, b2, beta)
-            total += cost
-            out = abs(n1) > X_HALF or abs(n2) > X_HALF
-            if out and not exit_update:
-                break
-            row2 = state_row(n1, n2, n3, p, int(lq[k + 1]), int(lc[k + 1]))
-            lo2, hi2 = action_range(p)
-            n_tr = update(qt, row, a, lo, hi, cost, row_min(qt, row2, lo2, hi2), trace, n_tr, gamma, lam, mode,
-                          alpha_static, rho, power, floor)
-            n_up += 1
-            if out:
-                break
-            row = row2
-            lo = lo2
-            hi = hi2
-        stats[f - f0, 0] = n_up
-        stats[f - f0, 1] = n_fly
-        stats[f - f0, 2] = total
+                for k in range(steps):
+                    record[f - f0, k, 0] = np.nan
+        for k in range(steps + 1):
+            k1 = min(k + 1, steps)
+            lx, ly, lpsi = leader[k1, 0], leader[k1, 1], leader[k1, 2]
+            lq1 = int(leader[k1, 3])
+            lc1 = int(leader[k1, 4])
+            c1 = cl[k1]
+            s1 = sl[k1]
+            for j in range(n):
+                if not active[j]:
+                    continue
+                f = g0 + j
+                row = ints[j, _ROW]
+                lo = ints[j, _LO]
+                hi = ints[j, _HI]
+                pend = ints[j, _PEND]
+                if pend != _NONE:  # the update of step k − 1, now that the row of z_k has arrived
+                    ints[j, _NTR] = update(qt, ints[j, _PROW], ints[j, _PA], ints[j, _PLO], ints[j, _PHI],
+                                           xs[j, _COST], row_min(qt, row, lo, hi), traces[j], ints[j, _NTR], gamma,
+                                           lam, mode, alpha_static, rho, power, floor)
+                    stats[f - f0, 0] += 1.0
+                    if pend == _LEARN_LAST:
+                        active[j] = False
+                        continue
+                if k == steps:
+                    continue
+                ctr = (f * (steps + 1) + k) * SLOTS_PER_STEP
+                a = epsilon_greedy(qt, row, lo, hi, key_u, ctr, epsilon)
+                x, y, psi = xs[j, _X], xs[j, _Y], xs[j, _PSI]
+                p = ints[j, _P]
+                if use_model:  # model_step, with the end-roll indices looked up once
+                    sec = sector_of(psi)
+                    m = 0
+                    if kind == 1:
+                        cnt = counts[p, a, sec]
+                        if cnt > 0:
+                            top = cnt if cnt < n_keep else n_keep
+                            m = int(uniform(key_u, ctr + 2) * top)
+                            m = top - 1 if m >= top else m
+                    up, ua, us, um = np.uint64(p), np.uint64(a), np.uint64(sec), np.uint64(m)
+                    xm = sub[up, ua, us, um, 0]
+                    ym = sub[up, ua, us, um, 1]
+                    c = math.cos(psi)
+                    sn = math.sin(psi)
+                    x2 = x + c * xm - sn * ym
+                    y2 = y + sn * xm + c * ym
+                    psi2 = wrap_angle(psi + sub[up, ua, us, um, 2])
+                    p2 = roll_of[up, ua, us, um]
+                    phi_end = 0.0
+                else:  # true_step, with the draws made (and the table entries prefetched) a tick ago
+                    i = ints[j, _I]
+                    x2, y2, psi2 = table_step(x, y, psi, xs[j, _S], xs[j, _EX], xs[j, _EY], xs[j, _EP], p, a, i,
+                                              disp, t_end, s0, inv_ds, eta0, g)
+                    phi_end = end_roll[p, a, i]
+                    p2 = p + a - 1
+                stats[f - f0, 1] += 1.0
+                if f - f0 < n_rec:
+                    r = record[f - f0, k]
+                    r[0], r[1], r[2], r[3], r[4] = x, y, psi, p, a
+                    r[5], r[6], r[7], r[8] = x2, y2, psi2, phi_end
+                dx = x2 - lx
+                dy = y2 - ly
+                n1 = c1 * dx + s1 * dy
+                n2 = -s1 * dx + c1 * dy
+                n3 = wrap_angle(psi2 - lpsi)
+                cost = cost_g(n1, n2, n3, b1, b2, beta)
+                stats[f - f0, 2] += cost
+                out = abs(n1) > X_HALF or abs(n2) > X_HALF
+                if out and not exit_update:
+                    active[j] = False
+                    continue
+                row2 = state_row(n1, n2, n3, p2, lq1, lc1)
+                prefetch(qt, row2)
+                prefetch(qt, row2 + 2)
+                lo2, hi2 = action_range(p2)
+                if not use_model and not out and k + 1 < steps:
+                    i, s, ex, ey, ep = step_draws(key_u, key_n, ctr + SLOTS_PER_STEP, disturbed, s_mean, s_sd,
+                                                  eta_mean, eta_sd, n_bank)
+                    ints[j, _I] = i
+                    xs[j, _S], xs[j, _EX], xs[j, _EY], xs[j, _EP] = s, ex, ey, ep
+                    _prefetch_disp(dflat, p2, lo2, hi2, i, s, s0, inv_ds, n_bank, n_speed)
+                xs[j, _X], xs[j, _Y], xs[j, _PSI], xs[j, _COST] = x2, y2, psi2, cost
+                ints[j, _P], ints[j, _ROW], ints[j, _LO], ints[j, _HI] = p2, row2, lo2, hi2
+                ints[j, _PROW], ints[j, _PA], ints[j, _PLO], ints[j, _PHI] = row, a, lo, hi
+                ints[j, _PEND] = _LEARN_LAST if out else _LEARN
 
 
 @nb.njit(cache=True)

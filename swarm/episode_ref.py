@@ -9,8 +9,9 @@ at the same counters — so a seeded kernel run and a reference run must agree.
 - :func:`follower_episode_ref`: one follower's episode of
   :func:`swarm.episode.follower_episodes` (start draw, ε-greedy, transition, cost, the
   perimeter rule, Peng's Q(λ) update on a flat float32 table);
-- :func:`follower_episodes_ref`: followers f0..f1−1 one after the other (the order a
-  single-threaded kernel runs them in);
+- :func:`follower_episodes_ref`: followers f0..f1−1 in groups of ``width``, each group's
+  followers taking turns tick by tick (the order a single-threaded kernel runs them in;
+  ``width`` 1 is one follower after the other);
 - :func:`leader_episode_ref`: :func:`swarm.episode.leader_episode`;
 - :func:`learn_model_ref`: :func:`swarm.episode.learn_model`, (3.19)–(3.22);
 - :func:`model_step_ref`: :func:`swarm.episode.model_step`, (3.23)–(3.25);
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from fractions import Fraction
 
 import numpy as np
 
@@ -82,11 +84,18 @@ def relative_ref(x: float, y: float, psi: float, xl: float, yl: float, psil: flo
 # --- Peng's Q(λ) ----------------------------------------------------------------------
 
 
+def power_ref(x: float, power: float) -> float:
+    """x^p as the kernels take it: for p = 3 the exact cube rounded once to a float, else ``**``."""
+    if power == 3.0:
+        return float(Fraction(x) ** 3)
+    return x ** power
+
+
 def alpha_ref(delta: float, variable: bool, alpha_static: float, rho: float, power: float, floor: float) -> float:
     """(3.18): α(δ) = max(min(1, (|δ|/ϱ)^p), ς), or the static α."""
     if not variable:
         return alpha_static
-    return max(min(1.0, (abs(delta) / rho) ** power), floor)
+    return max(min(1.0, power_ref(abs(delta) / rho, power)), floor)
 
 
 def peng_update_ref(q: np.ndarray, row: int, a: int, actions: list[int], cost: float, min_next: float,
@@ -211,12 +220,15 @@ def leader_episode_ref(key_u: int, key_n: int, steps: int, env: EnvRef) -> np.nd
     return out
 
 
-def follower_episode_ref(q: np.ndarray, f: int, key_u: int, key_n: int, leader: np.ndarray, env: EnvRef,
-                         learn: LearnRef) -> tuple[tuple[int, int, float], list[tuple]]:
-    """Follower ``f``'s episode against ``leader``, updating the flat table ``q`` in place.
+def follower_ticks_ref(q: np.ndarray, f: int, key_u: int, key_n: int, leader: np.ndarray, env: EnvRef,
+                      learn: LearnRef, out: dict):
+    """Follower ``f``'s episode against ``leader`` as a generator, one tick per ``next``.
 
-    Returns the stats (updates made, steps flown, summed cost) and the samples
-    (x, y, ψ, p, a, x', y', ψ', φ') of the steps flown.
+    Each tick makes the TD update of the previous step (Peng's Q(λ) on the flat table ``q``,
+    in place), then the ε-greedy choice and the flight of this step, and yields before the
+    table row of the new state is read: other followers of a group take their turn there.
+    When the episode ends, ``out`` holds the stats (updates made, steps flown, summed cost)
+    and the samples (x, y, ψ, p, a, x', y', ψ', φ') of the steps flown.
     """
     key_u, key_n = int(key_u), int(key_n)
     steps = learn.steps
@@ -240,7 +252,8 @@ def follower_episode_ref(q: np.ndarray, f: int, key_u: int, key_n: int, leader: 
     trace: list[int] = []
     n_up = n_fly = 0
     total = 0.0
-    samples = []
+    samples: list[tuple] = []
+    out["stats"], out["samples"] = (0, 0, 0.0), samples
     for k in range(steps):
         ctr = (f * (steps + 1) + k) * SLOTS
         if uniform_ref(key_u, ctr) < learn.epsilon:                          # ε-greedy
@@ -268,37 +281,60 @@ def follower_episode_ref(q: np.ndarray, f: int, key_u: int, key_n: int, leader: 
         n1, n2, n3 = relative_ref(x, y, psi, leader[k + 1, 0], leader[k + 1, 1], leader[k + 1, 2])
         cost = g_ref(n1, n2, n3, learn.cost.b1, learn.cost.b2, learn.cost.beta)   # (3.7)
         total += cost
-        out = abs(n1) > X_HALF or abs(n2) > X_HALF                           # the perimeter rule
-        if out and not learn.exit_update:
+        out["stats"] = (n_up, n_fly, total)
+        leaving = abs(n1) > X_HALF or abs(n2) > X_HALF                       # the perimeter rule
+        if leaving and not learn.exit_update:
             break
         row2 = row_of(n1, n2, n3, p, int(leader[k + 1, 3]), int(leader[k + 1, 4]))
         acts2 = valid_actions(p)
+        yield                                                                # end of tick k
         min_next = min(float(q[row2 + b]) for b in acts2)
         trace = peng_update_ref(q, row, a, acts, cost, min_next, trace, learn.gamma, learn.lam, learn.alpha,
                                 learn.trace_len)
         n_up += 1
-        if out:
+        out["stats"] = (n_up, n_fly, total)
+        if leaving:
             break
         row, acts = row2, acts2
-    return (n_up, n_fly, total), samples
+
+
+def follower_episode_ref(q: np.ndarray, f: int, key_u: int, key_n: int, leader: np.ndarray, env: EnvRef,
+                         learn: LearnRef) -> tuple[tuple[int, int, float], list[tuple]]:
+    """Follower ``f``'s whole episode against ``leader``, updating the flat table ``q`` in place.
+
+    Returns the stats (updates made, steps flown, summed cost) and the samples
+    (x, y, ψ, p, a, x', y', ψ', φ') of the steps flown.
+    """
+    out: dict = {}
+    for _ in follower_ticks_ref(q, f, key_u, key_n, leader, env, learn, out):
+        pass
+    return out["stats"], out["samples"]
 
 
 def follower_episodes_ref(q: np.ndarray, f0: int, f1: int, key_u: int, key_n: int, leader: np.ndarray,
-                          env: EnvRef, learn: LearnRef, n_rec: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Followers f0..f1−1 in order on one table; returns (stats, record) shaped like the kernel's.
+                          env: EnvRef, learn: LearnRef, n_rec: int = 0,
+                          width: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Followers f0..f1−1 on one table; returns (stats, record) shaped like the kernel's.
 
-    ``record`` is (n_rec, steps, 9) as the kernel fills a zeroed array: x is NaN at steps
-    not flown.
+    Followers go in groups f0.., f0 + width.., one group after the other; within a group they
+    take turns tick by tick, in order (the lockstep of swarm.lockstep). ``record`` is
+    (n_rec, steps, 9) as the kernel fills a zeroed array: x is NaN at steps not flown.
     """
     stats = np.zeros((f1 - f0, 3))
     record = np.zeros((n_rec, learn.steps, 9))
     record[:, :, 0] = np.nan
-    for f in range(f0, f1):
-        st, smp = follower_episode_ref(q, f, key_u, key_n, leader, env, learn)
-        stats[f - f0] = st
-        if f - f0 < n_rec:
-            for k, r in enumerate(smp):
-                record[f - f0, k] = r
+    for g0 in range(f0, f1, width):
+        group = range(g0, min(g0 + width, f1))
+        outs = [{} for _ in group]
+        ticks = [follower_ticks_ref(q, f, key_u, key_n, leader, env, learn, o) for f, o in zip(group, outs,
+                                                                                                strict=True)]
+        while ticks:
+            ticks = [t for t in ticks if next(t, StopIteration) is not StopIteration]
+        for f, o in zip(group, outs, strict=True):
+            stats[f - f0] = o["stats"]
+            if f - f0 < n_rec:
+                for k, r in enumerate(o["samples"]):
+                    record[f - f0, k] = r
     return stats, record
 
 

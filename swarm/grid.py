@@ -45,11 +45,32 @@ TIE_ORDER = (1, 0, 2)
 """Greedy ties are broken in this order: hold, then −15°, then +15°."""
 
 
-@nb.njit(cache=True)
+TWO_PI = 2.0 * math.pi
+
+
+@nb.njit(cache=True, inline="always")
+def mod_two_pi(a):
+    """``a % (2π)`` with Python's float semantics, bit for bit, without fmod when −2π < a < 4π.
+
+    In that range fmod's exact result is a, a − 2π (exact by Sterbenz's lemma) or, for a < 0,
+    Python's adjusted a + 2π; ``a + 0.0`` turns −0.0 into Python's +0.0. The three are
+    computed and selected without branches; anything else goes through ``%``.
+    """
+    if -TWO_PI < a < 2.0 * TWO_PI:
+        mid = a + 0.0
+        high = a - TWO_PI
+        low = a + TWO_PI
+        r = high if a >= TWO_PI else mid
+        return low if a < 0.0 else r
+    return a % TWO_PI
+
+
+@nb.njit(cache=True, inline="always")
 def wrap_angle(a):
-    """Wrap an angle to [−π, π) (open point 3)."""
-    r = (a + math.pi) % (2.0 * math.pi) - math.pi
-    return r - 2.0 * math.pi if r >= math.pi else r
+    """Wrap an angle to [−π, π) (open point 3): ``(a + π) % 2π − π``, then −π for a rounded +π."""
+    r = mod_two_pi(a + math.pi) - math.pi
+    r2 = r - TWO_PI
+    return r2 if r >= math.pi else r
 
 
 @nb.njit(cache=True)

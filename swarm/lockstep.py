@@ -137,9 +137,8 @@ class FollowerBatch:
     def step(self, k: int, lx: float, ly: float, lpsi: float, lq: int, lc: int) -> int:
         tr, cfg, m, co = self.tr, self.tr.cfg, self.tr.model, self.tr.cost
         t = tr.table
-        eta_mean = np.array([m.eta_x_mean, m.eta_y_mean, m.eta_psi_mean])
         return tick(self.qt, self.ids, self.keys[0], self.keys[1], k, cfg.steps, lx, ly, lpsi, lq, lc, self.xs,
-                    self.ints, self.traces, t.disp, t.t_end, np.nan_to_num(tr.bank.end_roll), t.s0, t.inv_ds,
-                    t.eta0, m.g, m.speed_mean, m.speed_sd, eta_mean, m.eta_sd, tr.bank.trajectories, co.b1, co.b2,
+                    self.ints, self.traces, t.disp, t.t_end, tr._end_roll, t.s0, t.inv_ds,
+                    t.eta0, m.g, m.speed_mean, m.speed_sd, tr._eta_mean, m.eta_sd, tr.bank.trajectories, co.b1, co.b2,
                     co.beta, cfg.gamma, cfg.lam, cfg.epsilon, cfg.alpha_mode, cfg.alpha_static, cfg.rho, cfg.power,
                     cfg.floor, cfg.exit_update, self.out_z, self.out_tr)

@@ -19,33 +19,48 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from .intrinsics import cube
+
 ALPHA_STATIC = 0
 ALPHA_VARIABLE = 1
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def alpha_of(delta, mode, alpha_static, rho, power, floor):
-    """(3.18): α(δ) = max(min(1, (|δ|/ϱ)^p), ς) when variable, else the static α."""
+    """(3.18): α(δ) = max(min(1, (|δ|/ϱ)^p), ς) when variable, else the static α.
+
+    For the thesis's p = 3 the power is the correctly rounded cube (:func:`swarm.intrinsics.cube`,
+    a few multiplications instead of libm's ``pow``, which is one ulp off for about 0.08 % of
+    arguments); other p use ``pow``. The clamps are selects, not branches.
+    """
     if mode == ALPHA_STATIC:
         return alpha_static
-    a = (abs(delta) / rho) ** power
-    if a > 1.0:
-        a = 1.0
+    x = abs(delta) / rho
+    if power == 3.0:
+        a = cube(x)
+    else:
+        a = x ** power
+    a = 1.0 if a > 1.0 else a
     return a if a > floor else floor
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def row_min(q, row, lo, hi):
-    """min over valid actions lo..hi of Q(row, ·)."""
-    m = q[row + lo]
-    for a in range(lo + 1, hi + 1):
-        v = q[row + a]
-        if v < m:
-            m = v
-    return m
+    """min over valid actions lo..hi of Q(row, ·), taken in the order lo, …, hi (strict <).
+
+    Valid ranges are 0..2, 1..2 and 0..1, so the three values of the row are read and the
+    minimum is selected without branches; unsigned indices spare numba's negative-index fix-up.
+    """
+    ur = np.uint64(row)
+    v0 = q[ur]
+    v1 = q[ur + np.uint64(1)]
+    v2 = q[ur + np.uint64(2)]
+    m = v0 if lo == 0 else v1
+    m = v1 if (lo == 0) & (v1 < m) else m
+    return v2 if (hi == 2) & (v2 < m) else m
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def update(q, row, a, lo, hi, cost, min_next, trace, n_trace, gamma, lam, mode, alpha_static, rho, power,
            floor):
     """One Peng's Q(λ) step on the flat table ``q`` (in place, no locks).
@@ -56,7 +71,8 @@ def update(q, row, a, lo, hi, cost, min_next, trace, n_trace, gamma, lam, mode, 
     never reaches the table.
     """
     target = cost + gamma * min_next
-    qa = q[row + a]
+    ia = np.uint64(row + a)
+    qa = q[ia]
     delta = target - qa
     delta2 = target - row_min(q, row, lo, hi)
     if not (np.isfinite(delta) and np.isfinite(delta2)):
@@ -66,9 +82,9 @@ def update(q, row, a, lo, hi, cost, min_next, trace, n_trace, gamma, lam, mode, 
     decay = gamma * lam
     for j in range(n_trace):
         w *= decay
-        idx = trace[j]
+        idx = np.uint64(trace[j])
         q[idx] += alpha * w * delta2
-    q[row + a] += alpha * delta
+    q[ia] += alpha * delta
     cap = trace.shape[0]
     keep = n_trace if n_trace < cap else cap - 1
     for j in range(keep, 0, -1):

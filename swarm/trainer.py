@@ -67,6 +67,9 @@ class LearnerConfig:
     """Make the update of the step that leaves X² before the follower stops learning."""
     start: str = "grid"
     """Followers' start distribution: ``grid`` (uniform over X²), ``annulus`` or ``disc:R``."""
+    interleave: int = 16
+    """Followers a thread flies together, in lockstep (swarm.episode.follower_episodes): their
+    table reads overlap. 1 flies them one after the other (the order before this setting)."""
 
     def __post_init__(self) -> None:
         if self.algorithm not in ("q", "dyna"):
@@ -96,6 +99,8 @@ class LearnerConfig:
             raise ValueError("steps must be an int >= 1")
         if not (isinstance(self.planner_chunk, int) and self.planner_chunk >= 1):
             raise ValueError("planner_chunk must be an int >= 1")
+        if not (isinstance(self.interleave, int) and 1 <= self.interleave <= 4096):
+            raise ValueError("interleave must be an int in [1, 4096]")
         if not self.planner_budget > 0:
             raise ValueError("planner_budget must be > 0 seconds")
         if self.model_kind not in ("mean", "samples"):
@@ -198,12 +203,13 @@ class Trainer:
         self.model_l = InternalModel.empty(cfg.model_kind, cfg.model_samples)
         self._leader = np.zeros((cfg.steps + 1, 6))
         self._no_record = np.zeros((0, cfg.steps, 9))
+        self._end_roll = np.nan_to_num(self.bank.end_roll)
+        self._eta_mean = np.array([model.eta_x_mean, model.eta_y_mean, model.eta_psi_mean])
 
     # --- kernels' argument lists -------------------------------------------------
     def _env(self, use_model: bool, im: InternalModel, leader: bool = False):
         t, m = (self.leader_table if leader else self.table), self.model
-        return (use_model, t.disp, t.t_end, np.nan_to_num(self.bank.end_roll), t.s0, t.inv_ds, t.eta0, m.g,
-                m.speed_mean, m.speed_sd)
+        return (use_model, t.disp, t.t_end, self._end_roll, t.s0, t.inv_ds, t.eta0, m.g, m.speed_mean, m.speed_sd)
 
     def _keys(self, role: int) -> tuple[np.uint64, np.uint64]:
         """Random-stream keys of (seed, role, episode): uniforms and normals."""
@@ -226,11 +232,10 @@ class Trainer:
         im = self.model_f
         stats = np.zeros((f1 - f0, 3))
         env = self._env(use_model, im)
-        eta_mean = np.array([m.eta_x_mean, m.eta_y_mean, m.eta_psi_mean])
         follower_episodes(self.flat, f0, f1, ku, kn, c.steps, leader, *env[:-2], m.speed_mean, m.speed_sd,
-                          eta_mean, m.eta_sd, self.bank.trajectories, im.sub, im.counts, im.kind, co.b1, co.b2,
+                          self._eta_mean, m.eta_sd, self.bank.trajectories, im.sub, im.counts, im.kind, co.b1, co.b2,
                           co.beta, c.gamma, c.lam, c.epsilon, c.alpha_mode, c.alpha_static, c.rho, c.power,
-                          c.floor, c.trace_len, c.exit_update, *c.start_bounds, record, stats)
+                          c.floor, c.trace_len, c.exit_update, *c.start_bounds, c.interleave, record, stats)
         return stats
 
     # --- one episode -------------------------------------------------------------

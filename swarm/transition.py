@@ -76,7 +76,7 @@ def build_table(model: Model, bank: RollBank) -> TransitionTable:
                            eta0=float(model.eta_psi_mean), g=float(model.g))
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def step(x, y, psi, s, eta_x, eta_y, eta_psi, p, a, i, disp, t_end, s0, inv_ds, eta0, g):
     """One step of (3.5) from the table: returns (x', y', ψ')."""
     u = (s - s0) * inv_ds

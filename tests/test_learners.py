@@ -120,7 +120,7 @@ def _kernel_leader(world: World, ku: int, kn: int, im: InternalModel | None = No
 
 
 def _kernel_followers(qflat, f0, f1, ku, kn, leader, world: World, cfg: LearnerConfig, im=None, n_rec=0,
-                      cost: Cost | None = None):
+                      cost: Cost | None = None, width: int = 1):
     use_model = im is not None
     im = im or InternalModel.empty("mean", 1)
     t, m, co = world.table, world.model, cost or Cost()
@@ -131,7 +131,7 @@ def _kernel_followers(qflat, f0, f1, ku, kn, leader, world: World, cfg: LearnerC
                       world.end_roll, t.s0, t.inv_ds, t.eta0, m.g, m.speed_mean, m.speed_sd, eta_mean, m.eta_sd,
                       world.bank.trajectories, im.sub, im.counts, im.kind, co.b1, co.b2, co.beta, cfg.gamma,
                       cfg.lam, cfg.epsilon, cfg.alpha_mode, cfg.alpha_static, cfg.rho, cfg.power, cfg.floor,
-                      cfg.trace_len, cfg.exit_update, *cfg.start_bounds, record, stats)
+                      cfg.trace_len, cfg.exit_update, *cfg.start_bounds, width, record, stats)
     return stats, record
 
 
