@@ -53,8 +53,10 @@ class LearnerConfig:
     """N_p, simulated followers in the planner (dyna only)."""
     planner_budget: float = 25.0
     """Wall-clock budget of the planner per episode [s]; it stops between chunks."""
-    planner_chunk: int = 16_384
-    """Followers per planner chunk; the budget is checked between chunks."""
+    planner_chunk: int = 65_536
+    """Followers per planner chunk; the budget is checked between chunks. Each chunk is one parallel
+    kernel call, whose start and join cost milliseconds when the cores are shared, hence chunks of
+    about 0.1 s of work. A multiple of ``interleave`` keeps the follower groups of an unchunked run."""
     model_kind: str = "mean"
     """Internal model: ``mean`` (3.22) or ``samples`` (keep the most recent; future work 2)."""
     model_samples: int = 32

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numba as nb
 import numpy as np
 import pytest
 
@@ -20,6 +21,7 @@ from swarm.grid import (
     STATE_SHAPE,
     X_VALUES,
     inside,
+    mod_two_pi,
     n_choices,
     pos_index,
     pos_index_ref,
@@ -148,6 +150,41 @@ def test_wrap_angle_kernel_matches_reference_and_range():
         assert k == pytest.approx(round(k), abs=1e-9)
     assert wrap_angle(math.pi) == -math.pi
     assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2, abs=1e-15)
+
+
+@nb.njit
+def _wrap_fmod(a):
+    """The wrap as first written, through libm's fmod (numba's float % follows Python's)."""
+    r = (a + math.pi) % (2.0 * math.pi) - math.pi
+    return r - 2.0 * math.pi if r >= math.pi else r
+
+
+@nb.njit
+def _mod_fmod(a):
+    return a % (2.0 * math.pi)
+
+
+def _bits(x: float) -> int:
+    return int(np.array([x]).view(np.uint64)[0])
+
+
+def test_wrap_angle_and_mod_two_pi_are_bit_identical_to_fmod():
+    """The fast paths (no fmod for −2π < a < 4π) must give every bit of the fmod form, signed zeros included."""
+    rng = np.random.default_rng(12)
+    two = 2 * math.pi
+    edges = [0.0, -0.0, math.pi, -math.pi, two, -two, 2 * two, -2 * two, 3 * math.pi, -3 * math.pi, 1e-300,
+             -1e-300, 5e-324, -5e-324, 1e6, -1e6, 1e300, math.inf, -math.inf, math.nan]
+    near = [float(np.nextafter(e, d)) for e in edges[:10] for d in (-np.inf, np.inf)]
+    vals = np.concatenate([rng.uniform(-20, 20, 20000), rng.uniform(-2 * two, 3 * two, 20000), edges, near])
+    for a in vals:
+        for fast, slow in ((wrap_angle, _wrap_fmod), (mod_two_pi, _mod_fmod)):
+            got, want = fast(a), slow(a)
+            if math.isnan(want):
+                assert math.isnan(got), (fast, a)
+            else:
+                assert _bits(got) == _bits(want), (fast, a, got, want)
+        if math.isfinite(a):
+            assert _bits(mod_two_pi(a)) == _bits(a % (2 * math.pi)), a  # Python's own float %
 
 
 def test_wrap_angle_just_below_minus_pi_stays_in_range():

@@ -3,12 +3,16 @@ the episode kernels against the plain references of swarm.episode_ref, and the t
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
+from fractions import Fraction
 
+import numba as nb
 import numpy as np
 import pytest
 
+from benchmarks import learners_v1
 from evaluation.gamma import Evaluator
 from swarm.episode import (
     SECTORS,
@@ -24,6 +28,7 @@ from swarm.episode import (
 from swarm.episode_ref import (
     EnvRef,
     LearnRef,
+    alpha_ref,
     follower_episodes_ref,
     leader_episode_ref,
     learn_model_ref,
@@ -33,9 +38,10 @@ from swarm.episode_ref import (
     valid_actions,
 )
 from swarm.grid import N_ACT, N_Q, N_ROLL, Q_SHAPE, wrap_angle
+from swarm.intrinsics import cube
 from swarm.kinematics import fly
 from swarm.params import M1, M2, Cost, Model, RollLoop
-from swarm.peng import ALPHA_STATIC, ALPHA_VARIABLE, PengReference, alpha_of, update
+from swarm.peng import ALPHA_STATIC, ALPHA_VARIABLE, PengReference, alpha_of, row_min, update
 from swarm.policy import greedy
 from swarm.rng import key_of_ref, normal_ref, uniform_ref
 from swarm.roll import build_bank
@@ -355,6 +361,57 @@ def test_static_alpha(delta):
     assert alpha_of(delta, ALPHA_STATIC, 0.8, 120.0, 3.0, 0.005) == 0.8
 
 
+@nb.njit
+def _cube(x):
+    return cube(x)
+
+
+def test_cube_is_correctly_rounded():
+    # (3.18) with p = 3 takes x³ from two FMAs: it must be the exact cube rounded once (libm's pow is
+    # one ulp off for about 0.08 % of arguments, so x ** 3.0 is not the reference)
+    rng = np.random.default_rng(13)
+    xs = np.concatenate([rng.uniform(0, 1, 4000), rng.uniform(0, 10, 1000), 10.0 ** rng.uniform(-5, 2, 1000),
+                         [0.0, 1.0, 0.5, 0.25, 1 / 3, 0.1, 2.0, 1e-100, 123.456, float(2 ** 18 + 1)]])
+    for x in xs:
+        assert _cube(x) == float(Fraction(float(x)) ** 3), x
+
+
+@pytest.mark.parametrize("power", [3.0, 2.5, 1.0])
+def test_alpha_of_matches_reference(power):
+    rng = np.random.default_rng(14)
+    for d in np.concatenate([rng.uniform(-300, 300, 3000), [0.0, -0.0, 120.0, -120.0, 20.5, 1e9]]):
+        assert alpha_of(d, ALPHA_VARIABLE, 0.0, 120.0, power, 0.005) == alpha_ref(d, True, 0.0, 120.0, power,
+                                                                                    0.005), d
+
+
+def _greedy_loop(q, row, lo, hi):
+    """greedy_action as first written: a loop over −15°, +15° with branches."""
+    best, bv = 1, q[row + 1]
+    for a in (0, 2):
+        if lo <= a <= hi and q[row + a] < bv:
+            best, bv = a, q[row + a]
+    return best
+
+
+def _row_min_loop(q, row, lo, hi):
+    m = q[row + lo]
+    for a in range(lo + 1, hi + 1):
+        if q[row + a] < m:
+            m = q[row + a]
+    return m
+
+
+def test_branchless_greedy_and_row_min_equal_the_loops():
+    # every row over {−1, −0, +0, 2}³ (ties and signed zeros) at every roll index
+    q = np.array(list(itertools.product([-1.0, -0.0, 0.0, 2.0], repeat=3)), dtype=np.float32).reshape(-1)
+    for r in range(0, q.size, 3):
+        for p in range(N_ROLL):
+            lo, hi = action_range(p)
+            assert greedy_action(q, r, lo, hi) == _greedy_loop(q, r, lo, hi)
+            got, want = row_min(q, r, lo, hi), _row_min_loop(q, r, lo, hi)
+            assert got == want and math.copysign(1.0, got) == math.copysign(1.0, want)
+
+
 # =====================================================================================
 # Grid helpers of the kernels
 # =====================================================================================
@@ -574,17 +631,20 @@ def test_leader_episode_learned_model_matches_reference(worlds, kind):
     assert np.ptp(got[:, 0]) > 10  # it moved
 
 
-@pytest.mark.parametrize("name,exit_update,f0,f1", [("M1", True, 0, 3), ("M2", True, 0, 3),
-                                                    ("M1", False, 5, 40), ("M2", True, 5, 40)])
-def test_follower_episodes_true_model_match_reference(worlds, q_random, name, exit_update, f0, f1):
+@pytest.mark.parametrize("name,exit_update,f0,f1,width", [("M1", True, 0, 3, 1), ("M2", True, 0, 3, 1),
+                                                          ("M1", False, 5, 40, 1), ("M2", True, 5, 40, 1),
+                                                          ("M1", True, 5, 40, 4), ("M2", False, 5, 40, 7),
+                                                          ("M1", True, 0, 3, 16)])
+def test_follower_episodes_true_model_match_reference(worlds, q_random, name, exit_update, f0, f1, width):
     w = worlds[name]
     cfg = LearnerConfig(epsilon=0.3, exit_update=exit_update)
     ku, kn = _keys(1, ONLINE, 2)
     leader = _kernel_leader(w, *_keys(1, LEADER, 2))
     qk, qr = q_random.copy(), q_random.copy()
     n_rec = min(f1 - f0, 10)
-    sk, rk = _kernel_followers(qk, f0, f1, ku, kn, leader, w, cfg, n_rec=n_rec)
-    sr, rr = follower_episodes_ref(qr, f0, f1, ku, kn, leader, w.env(), LearnRef.from_config(cfg), n_rec=n_rec)
+    sk, rk = _kernel_followers(qk, f0, f1, ku, kn, leader, w, cfg, n_rec=n_rec, width=width)
+    sr, rr = follower_episodes_ref(qr, f0, f1, ku, kn, leader, w.env(), LearnRef.from_config(cfg), n_rec=n_rec,
+                                   width=width)
     _assert_same_run(qk, qr, q_random, sk, sr, rk, rr)
     if f1 - f0 > 30:
         assert (sk[:, 1] < T).any()  # some followers left X² (the perimeter rule was exercised)
@@ -594,17 +654,78 @@ def test_follower_episodes_true_model_match_reference(worlds, q_random, name, ex
             assert (sk[:, 0] < sk[:, 1]).any() and (sk[:, 0] >= sk[:, 1] - 1).all()
 
 
-@pytest.mark.parametrize("kind", ["mean", "samples"])
-def test_follower_episodes_learned_model_match_reference(worlds, q_random, kind):
+@pytest.mark.parametrize("kind,width", [("mean", 1), ("samples", 1), ("mean", 5), ("samples", 16)])
+def test_follower_episodes_learned_model_match_reference(worlds, q_random, kind, width):
     w = worlds["M1"]
     im = _random_model(kind, 21)
     cfg = LearnerConfig(algorithm="dyna", epsilon=0.2, alpha="0.1")
     ku, kn = _keys(4, PLANNER, 0)
     leader = _kernel_leader(w, *_keys(4, PLANNER_LEADER, 0), im=_random_model(kind, 22))
     qk, qr = q_random.copy(), q_random.copy()
-    sk, rk = _kernel_followers(qk, 0, 12, ku, kn, leader, w, cfg, im=im, n_rec=4)
-    sr, rr = follower_episodes_ref(qr, 0, 12, ku, kn, leader, w.env(True, im), LearnRef.from_config(cfg), n_rec=4)
+    sk, rk = _kernel_followers(qk, 0, 12, ku, kn, leader, w, cfg, im=im, n_rec=4, width=width)
+    sr, rr = follower_episodes_ref(qr, 0, 12, ku, kn, leader, w.env(True, im), LearnRef.from_config(cfg), n_rec=4,
+                                   width=width)
     _assert_same_run(qk, qr, q_random, sk, sr, rk, rr)
+
+
+@pytest.mark.parametrize("use_model", [False, True], ids=["true-model", "learned-model"])
+def test_interleaving_order_matters_and_the_reference_follows_it(worlds, use_model):
+    """200 followers started within 10 m of the leader share table rows, so the order in which their updates
+    land shows: groups of 8 differ from one after the other, and each matches the reference of its order
+    (on the learned model, which has no float32 interpolation, bit for bit)."""
+    w = worlds["M1"]
+    im = _random_model("mean", 23) if use_model else None
+    cfg = LearnerConfig(algorithm="dyna", epsilon=0.2, start="disc:10")
+    ku, kn = _keys(5, PLANNER if use_model else ONLINE, 1)
+    leader = _kernel_leader(w, *_keys(5, LEADER, 1))
+    env = w.env(True, im) if use_model else w.env()
+    q0 = np.zeros(N_Q, dtype=np.float32)
+    tables = {}
+    for width in (1, 8):
+        qk, qr = q0.copy(), q0.copy()
+        sk, rk = _kernel_followers(qk, 0, 200, ku, kn, leader, w, cfg, im=im, n_rec=24, width=width)
+        sr, rr = follower_episodes_ref(qr, 0, 200, ku, kn, leader, env, LearnRef.from_config(cfg), n_rec=24,
+                                       width=width)
+        _assert_same_run(qk, qr, q0, sk, sr, rk, rr)
+        if use_model:
+            np.testing.assert_array_equal(qk, qr)
+        tables[width] = qk
+    assert not np.array_equal(tables[1], tables[8])
+
+
+def _v1_followers(qflat, f0, f1, ku, kn, leader, world: World, cfg: LearnerConfig, im=None, n_rec=0):
+    """The previous kernel (benchmarks/learners_v1.py): one follower after the other, fmod and pow."""
+    use_model = im is not None
+    im = im or InternalModel.empty("mean", 1)
+    t, m, co = world.table, world.model, Cost()
+    record = np.zeros((n_rec, cfg.steps, 9))
+    stats = np.zeros((f1 - f0, 3))
+    eta_mean = np.array([m.eta_x_mean, m.eta_y_mean, m.eta_psi_mean])
+    learners_v1.follower_episodes(qflat, f0, f1, np.uint64(ku), np.uint64(kn), cfg.steps, leader, use_model, t.disp,
+                                  t.t_end, world.end_roll, t.s0, t.inv_ds, t.eta0, m.g, m.speed_mean, m.speed_sd,
+                                  eta_mean, m.eta_sd, world.bank.trajectories, im.sub, im.counts, im.kind, co.b1,
+                                  co.b2, co.beta, cfg.gamma, cfg.lam, cfg.epsilon, cfg.alpha_mode, cfg.alpha_static,
+                                  cfg.rho, cfg.power, cfg.floor, cfg.trace_len, cfg.exit_update, *cfg.start_bounds,
+                                  record, stats)
+    return stats, record
+
+
+@pytest.mark.parametrize("name,use_model", [("M1", False), ("M2", False), ("M1", True)])
+def test_width_one_reproduces_the_previous_kernel(worlds, q_random, name, use_model):
+    """With width 1 the new kernel makes the previous kernel's run bit for bit: same table, stats and samples
+    (the cube of (3.18) could differ from libm's pow by an ulp of α, which seldom reaches a float32 value)."""
+    w = worlds[name]
+    im = _random_model("samples", 24) if use_model else None
+    cfg = LearnerConfig(algorithm="dyna", epsilon=0.2)
+    ku, kn = _keys(6, PLANNER if use_model else ONLINE, 3)
+    leader = _kernel_leader(w, *_keys(6, LEADER, 3))
+    qa, qb = q_random.copy(), q_random.copy()
+    sa, ra = _kernel_followers(qa, 0, 300, ku, kn, leader, w, cfg, im=im, n_rec=20, width=1)
+    sb, rb = _v1_followers(qb, 0, 300, ku, kn, leader, w, cfg, im=im, n_rec=20)
+    np.testing.assert_array_equal(qa, qb)
+    np.testing.assert_array_equal(sa, sb)
+    np.testing.assert_array_equal(ra, rb)
+    assert (qa != q_random).sum() > 1000
 
 
 def _leader_samples_ref(leader: np.ndarray) -> np.ndarray:
@@ -626,7 +747,8 @@ def test_q_trainer_episodes_match_reference(worlds, q_random):
     for e in range(2):
         rep = tr.run_episode()
         leader = leader_episode_ref(*_keys(7, LEADER, e), T, w.env())
-        stats, _ = follower_episodes_ref(qr, 0, 4, *_keys(7, ONLINE, e), leader, w.env(), learn)
+        stats, _ = follower_episodes_ref(qr, 0, 4, *_keys(7, ONLINE, e), leader, w.env(), learn,
+                                         width=cfg.interleave)
         assert rep.episode == e and rep.online_updates == int(stats[:, 0].sum())
         assert rep.online_mean_cost == pytest.approx(stats[:, 2].sum() / stats[:, 1].sum(), rel=1e-9)
     assert tr.episode == 2
@@ -637,18 +759,21 @@ def test_dyna_trainer_episode_matches_reference(worlds, q_random):
     """One Dyna-Q-flocking episode (Algorithm 2): on line, model learning, planner leader and chunked planner."""
     w = worlds["M2"]
     cfg = LearnerConfig(algorithm="dyna", followers=3, planner_agents=40, planner_chunk=16, epsilon=0.2, seed=2,
-                        model_kind="samples", model_samples=3)
+                        model_kind="samples", model_samples=3, interleave=8)
     tr = Trainer(M2, cfg, q=q_random.reshape(Q_SHAPE).copy(), bank=w.bank, table=w.table)
     rep = tr.run_episode()
     qr = q_random.copy()
     learn = LearnRef.from_config(cfg)
     mf, ml = InternalModel.empty("samples", 3), InternalModel.empty("samples", 3)
     leader = leader_episode_ref(*_keys(2, LEADER, 0), T, w.env())
-    stats, record = follower_episodes_ref(qr, 0, 3, *_keys(2, ONLINE, 0), leader, w.env(), learn, n_rec=3)
+    stats, record = follower_episodes_ref(qr, 0, 3, *_keys(2, ONLINE, 0), leader, w.env(), learn, n_rec=3,
+                                          width=cfg.interleave)
     learn_model_ref(mf.sub, mf.counts, record.transpose(1, 0, 2).reshape(-1, 9), 1)  # step order
     learn_model_ref(ml.sub, ml.counts, _leader_samples_ref(leader), 1)
     p_leader = leader_episode_ref(*_keys(2, PLANNER_LEADER, 0), T, w.env(True, ml))
-    p_stats, _ = follower_episodes_ref(qr, 0, 40, *_keys(2, PLANNER, 0), p_leader, w.env(True, mf), learn)
+    # the planner's chunks of 16 start new groups of cfg.interleave (8): the reference's groups of 8 from 0
+    p_stats, _ = follower_episodes_ref(qr, 0, 40, *_keys(2, PLANNER, 0), p_leader, w.env(True, mf), learn,
+                                       width=cfg.interleave)
     for got, ref in ((tr.model_f, mf), (tr.model_l, ml)):
         np.testing.assert_array_equal(got.counts, ref.counts)
         # 1e-7: the kernel interpolates the float32 transition table in float32, step_ref in float64
@@ -820,7 +945,8 @@ def test_episodes_to_benchmark():
                                 dict(lam=-0.5), dict(rho=0.0), dict(power=0.5), dict(floor=0.0),
                                 dict(trace_len=0), dict(followers=-1), dict(planner_agents=1.5), dict(steps=0),
                                 dict(planner_chunk=0), dict(planner_budget=0.0), dict(model_kind="last"),
-                                dict(model_samples=0), dict(episodes=-3), dict(seed=-1)])
+                                dict(model_samples=0), dict(episodes=-3), dict(seed=-1), dict(interleave=0),
+                                dict(interleave=2.0)])
 def test_learner_config_rejects(kw):
     with pytest.raises(ValueError):
         LearnerConfig(**kw)

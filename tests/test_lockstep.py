@@ -51,3 +51,40 @@ def test_batch_of_followers_learns_every_uav():
         flown += ~np.isnan(batch.out_tr[:, 0])
     assert (flown >= 1).all() and flown.max() <= cfg.steps
     assert np.isfinite(tr.q).all() and (tr.q != 0).sum() > 8
+
+
+def _lockstep_batches(tr: Trainer, lead: np.ndarray, episode: int, n: int, width: int) -> int:
+    """Followers 0..n−1 as FollowerBatches of ``width``, one batch's whole episode after the other."""
+    updates = 0
+    for g0 in range(0, n, width):
+        batch = FollowerBatch(tr, np.arange(g0, min(g0 + width, n)), tr.flat)
+        batch.begin(episode, lead[0, 0], lead[0, 1], lead[0, 2])
+        updates += sum(batch.step(k, lead[k, 0], lead[k, 1], lead[k, 2], int(lead[k, 3]), int(lead[k, 4]))
+                       for k in range(tr.cfg.steps + 1))
+    return updates
+
+
+@pytest.mark.parametrize("model", [M1, M2], ids=["M1", "M2"])
+def test_interleaved_groups_equal_lockstep_batches(model):
+    """The trainer flies followers in groups of ``interleave`` that take turns tick by tick: with one
+    thread, that is one FollowerBatch per group, the batches one after the other, update for update.
+    120 followers start within 10 m on an all-zero table, so they share rows and the order shows:
+    one after the other (interleave 1) is a different run."""
+    width, n = 8, 120
+    tables = {}
+    for interleave in (width, 1):
+        cfg = LearnerConfig(algorithm="q", followers=n, episodes=2, epsilon=0.3, start="disc:10",
+                            interleave=interleave)
+        a = Trainer(model, cfg)
+        b = Trainer(model, cfg, bank=a.bank, table=a.table)
+        for e in range(2):
+            a.episode = e
+            lead = a._fly_leader(LEADER, False)
+            stats = a._fly_followers(ONLINE, lead, 0, n, False, a._no_record)
+            updates = _lockstep_batches(b, lead, e, n, width)
+            if interleave == width:
+                assert updates == int(stats[:, 0].sum())
+                np.testing.assert_array_equal(a.q, b.q)
+        tables[interleave] = (a.q, b.q)
+    assert (tables[width][0] != 0).sum() > n
+    assert not np.array_equal(*tables[1])
