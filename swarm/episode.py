@@ -3,10 +3,12 @@
 One episode: a leader picks random commands from U(r) and flies T = 30 steps; every
 follower starts at a random state, acts ε-greedily on the shared table and makes Peng's
 Q(λ) updates (:mod:`swarm.peng`) at every step. The leader's flight does not depend on
-the followers, so it is computed first (:func:`leader_episode`); then every follower runs
-its whole episode independently, in parallel over followers, writing into the one shared
-table without locks (Hogwild). Followers of one episode therefore do not advance in
-lockstep; each sees the others' updates as they land.
+the followers, so it is computed first (:func:`leader_episode`); then the followers fly in
+groups of ``width`` (LearnerConfig.interleave), in parallel over groups, writing into the one
+shared table without locks (Hogwild). A group advances in lockstep, tick by tick, as a batch of
+:mod:`swarm.lockstep` does, so that each follower's random table read is prefetched while the
+others of its group take their turn; groups do not wait for each other, and each follower sees
+the others' updates as they land.
 
 The same kernels fly either the true stochastic model (the tabulated step of
 :mod:`swarm.transition`) or, for the planner, the learned internal model of
