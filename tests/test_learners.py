@@ -847,7 +847,8 @@ def _learning_drop(evaluator, gamma0, cfg):
 
 
 def test_q_flocking_learns(evaluator_m1, gamma_zero):
-    # measured (1 thread, seed 0): Γ_Ave 218.0 → 128.6, mean diff −89.3 (−41 %), SE 6.5, mean + 4·SE = −63.3
+    # measured (1 thread, seed 0, interleave 16): Γ_Ave 218.0 → 131.7, mean diff −86.3 (−40 %), SE 6.4,
+    # mean + 4·SE = −60.7 (interleave 1, the order before groups: 131.5, −86.5, SE 6.5)
     cfg = LearnerConfig(algorithm="q", alpha="var", followers=50_000, episodes=15, seed=0)
     mean, se = _learning_drop(evaluator_m1, gamma_zero, cfg)
     assert mean + 4 * se < 0
@@ -855,7 +856,8 @@ def test_q_flocking_learns(evaluator_m1, gamma_zero):
 
 
 def test_dyna_q_flocking_learns(evaluator_m1, gamma_zero):
-    # measured (1 thread, seed 0): Γ_Ave 218.0 → 156.8, mean diff −61.2 (−28 %), SE 6.3, mean + 4·SE = −36.0
+    # measured (1 thread, seed 0, interleave 16): Γ_Ave 218.0 → 162.2, mean diff −55.8 (−26 %), SE 6.2,
+    # mean + 4·SE = −30.9 (interleave 1, the order before groups: 162.4, −55.6, SE 6.2)
     cfg = LearnerConfig(algorithm="dyna", alpha="var", planner_agents=50_000, episodes=10, seed=0)
     mean, se = _learning_drop(evaluator_m1, gamma_zero, cfg)
     assert mean + 4 * se < 0
