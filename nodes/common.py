@@ -14,6 +14,7 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
@@ -175,36 +176,39 @@ class Node:
     def _watch_leader(self) -> None:
         """With the clock link faulted, the leader's 'done' may be lost: note when the leader
         leaves (its liveliness token, never faulted) so that :meth:`get` can stop the node."""
-        alive: set[str] = set()
-        lock = threading.Lock()
 
-        def cb(sample) -> None:
-            name = str(sample.key_expr).rsplit("/", 1)[-1]
-            with lock:
-                if str(sample.kind).endswith("PUT"):
-                    alive.add(name)
-                    self._leader_gone_since = None
-                else:
-                    alive.discard(name)
-                    if not alive:
-                        self._leader_gone_since = time.monotonic()
+        def on_change(alive: set[str], name: str, kind: str, key: str) -> None:
+            if kind.endswith("PUT"):
+                self._leader_gone_since = None
+            elif not alive:
+                self._leader_gone_since = time.monotonic()
 
-        self._subs.append(self.session.liveliness().declare_subscriber(self.keys.alive_role("leader"), cb,
-                                                                       history=True))
+        self._track_alive("leader", on_change)
 
     def watch_alive(self, role: str) -> set[str]:
-        """A live set of the names of nodes of ``role``, kept by liveliness."""
+        """A live set of the names of nodes of ``role``, kept by liveliness; every change also
+        lands in :attr:`inbox` as ("alive", {role, node, kind}, key)."""
+
+        def on_change(alive: set[str], name: str, kind: str, key: str) -> None:
+            self.inbox.put(("alive", {"role": role, "node": name, "kind": kind}, key))
+
+        return self._track_alive(role, on_change)
+
+    def _track_alive(self, role: str, on_change: Callable[[set[str], str, str, str], None]) -> set[str]:
+        """The live set of ``role`` by liveliness (with history); ``on_change(alive, name, kind,
+        key)`` runs after each change, under the set's lock."""
         alive: set[str] = set()
         lock = threading.Lock()
 
         def cb(sample) -> None:
-            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            key = str(sample.key_expr)
+            name, kind = key.rsplit("/", 1)[-1], str(sample.kind)
             with lock:
-                if str(sample.kind).endswith("PUT"):
+                if kind.endswith("PUT"):
                     alive.add(name)
                 else:
                     alive.discard(name)
-            self.inbox.put(("alive", {"role": role, "node": name, "kind": str(sample.kind)}, str(sample.key_expr)))
+                on_change(alive, name, kind, key)
 
         self._subs.append(self.session.liveliness().declare_subscriber(self.keys.alive_role(role), cb,
                                                                        history=True))
