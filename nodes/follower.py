@@ -76,6 +76,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     state_key = node.keys.follower_state(node.name)
     trans_key = node.keys.follower_transition(node.name)
     ack_key = node.keys.ack(node.name)
+    batch.warm_up()  # compile before the leader counts on this node's acks
     node.ready()
     updates = ticks = 0
     last_status = time.time()

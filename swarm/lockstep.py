@@ -125,6 +125,19 @@ class FollowerBatch:
         self.episode = -1
         self.keys = (np.uint64(0), np.uint64(0))
 
+    def warm_up(self) -> None:
+        """Compile (or load from numba's cache) the start and tick kernels before the first real
+        tick, on a scratch table, so that a node's first tick does not wait for the compiler.
+        The scratch table comes from calloc: only the few pages it touches are ever mapped."""
+        from .grid import N_Q
+
+        scratch = FollowerBatch(self.tr, self.ids[:1], np.zeros(N_Q, dtype=self.qt.dtype))
+        episode = self.tr.episode
+        scratch.begin(0, 0.0, 0.0, 0.0)
+        scratch.step(0, 0.0, 0.0, 0.0, 2, 1)
+        scratch.step(1, 10.0, 0.0, 0.0, 2, 1)
+        self.tr.episode = episode
+
     def begin(self, episode: int, lx: float, ly: float, lpsi: float) -> None:
         from .trainer import ONLINE
 

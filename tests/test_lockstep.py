@@ -88,3 +88,13 @@ def test_interleaved_groups_equal_lockstep_batches(model):
         tables[interleave] = (a.q, b.q)
     assert (tables[width][0] != 0).sum() > n
     assert not np.array_equal(*tables[1])
+
+
+def test_warm_up_leaves_the_table_and_the_batch_untouched():
+    cfg = LearnerConfig(algorithm="q", followers=4, episodes=1)
+    tr = Trainer(M1, cfg)
+    batch = FollowerBatch(tr, np.arange(4), tr.flat)
+    tr.episode = 7
+    batch.warm_up()
+    assert tr.episode == 7 and batch.episode == -1
+    assert not tr.q.any() and not batch.traces.any()
