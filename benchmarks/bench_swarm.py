@@ -1,9 +1,16 @@
 """Benchmark of the swarm emulator on this machine, measured in one run:
 
 - the Zenoh round-trip floor between two processes on loopback (ping → pong);
+- the fan-out floor: one process publishes a ping that 5 echo processes answer from their
+  Zenoh callbacks, and waits for all 5 pongs (no decoding, no work, no main-thread hop): the
+  most a lockstep tick with 5 follower processes could reach with this stack on this machine;
 - the lockstep tick rate of `swarm up` with 5 follower processes (no evaluator, no
-  recorder, no planner), beside that floor (one tick needs at least one round trip);
-- the planner node's throughput (TD updates per second) against the in-process planner's;
+  recorder, no planner), beside those floors;
+- the planner node's throughput (TD updates per second) against the in-process planner's,
+  like for like: the swarm with --plan-barrier (the planner plans while on-line flight
+  waits, as Algorithm 2 does in process) against the in-process trainer flying the same
+  episodes with the same settings; and, for information, the concurrent planner (no barrier),
+  which shares the two cores with the lockstep swarm;
 - resident memory per node and for the whole swarm, with the shared table counted once.
 
     python benchmarks/bench_swarm.py [--episodes 40]
@@ -73,6 +80,65 @@ def zenoh_rtt(n: int = 2000) -> dict[str, float]:
             "samples": len(rtts)}
 
 
+FAN_ECHO = """
+import os, sys, zenoh
+from shared.session import SessionSpec, build_config
+s = zenoh.open(build_config(SessionSpec(listen=("tcp/127.0.0.1:0",), connect=(sys.argv[1],))))
+pub = s.declare_publisher("bench/fan/pong/" + sys.argv[2])
+sub = s.declare_subscriber("bench/fan/ping", lambda smp: pub.put(smp.payload.to_bytes()))
+print("ready", flush=True)
+sys.stdin.read()
+os._exit(0)
+"""
+
+
+def fan_floor(n_echo: int = 5, rounds: int = 3000) -> dict[str, float]:
+    """Rounds per second of ping → ``n_echo`` pongs (each echo answers from its callback)."""
+    import zenoh
+
+    from shared.session import SessionSpec, build_config, free_port
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    s = zenoh.open(build_config(SessionSpec(listen=(ep,))))
+    lock, got, done = threading.Lock(), [0], threading.Event()
+
+    def on_pong(_smp) -> None:
+        with lock:
+            got[0] += 1
+            if got[0] >= n_echo:
+                done.set()
+
+    sub = s.declare_subscriber("bench/fan/pong/*", on_pong)
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    kids = [subprocess.Popen([sys.executable, "-c", FAN_ECHO, ep, str(i)], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True, env=env) for i in range(n_echo)]
+    for k in kids:
+        k.stdout.readline()
+    pub = s.declare_publisher("bench/fan/ping")
+
+    def one(timeout: float) -> bool:
+        with lock:
+            got[0] = 0
+            done.clear()
+        pub.put(b"{}")
+        return done.wait(timeout)
+
+    t_end = time.time() + 15
+    while time.time() < t_end and not one(0.2):  # until every route is up
+        pass
+    for _ in range(200):  # warm-up
+        one(1.0)
+    t0 = time.perf_counter()
+    complete = sum(one(1.0) for _ in range(rounds))
+    dt = time.perf_counter() - t0
+    for k in kids:
+        k.stdin.close()
+        k.wait(10)
+    sub.undeclare()
+    s.close()
+    return {"echo_processes": n_echo, "rounds": rounds, "complete": complete, "rounds_per_s": rounds / dt}
+
+
 def rss_sampler(run: str, stop: threading.Event, peak: dict) -> None:
     while not stop.is_set():
         for pid in os.listdir("/proc"):
@@ -113,7 +179,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--episodes", type=int, default=40)
     ap.add_argument("--planner-agents", type=int, default=200_000)
-    ap.add_argument("--planner-episodes", type=int, default=5)
+    ap.add_argument("--planner-episodes", type=int, default=12)
     a = ap.parse_args()
     out = tempfile.mkdtemp(prefix="bench-swarm-")
     res: dict = {}
@@ -122,37 +188,49 @@ def main() -> None:
     print(f"Zenoh round trip on loopback: median {rtt['median_s'] * 1e3:.3f} ms, p90 {rtt['p90_s'] * 1e3:.3f} ms "
           f"-> floor {rtt['floor_ticks_per_s']:.0f} ticks/s")
 
+    fan = fan_floor(5)
+    res["fan_out_floor"] = fan
+    print(f"fan-out floor, ping -> 5 echo processes -> 5 pongs: {fan['rounds_per_s']:.0f} rounds/s "
+          f"({fan['complete']}/{fan['rounds']} complete)")
+
     s, _ = swarm(["--episodes", str(a.episodes), "--followers", "5", "--planner-agents", "0", "--no-recorder",
                   "--no-evaluator"], f"bl{os.getpid()}", out)
     lead = s["leader"]
     res["lockstep"] = {"ticks_per_s": lead["ticks_per_s"], "ticks": lead["ticks"], "timeouts": lead["tick_timeouts"],
-                       "ratio_to_rtt_floor": lead["ticks_per_s"] / rtt["floor_ticks_per_s"]}
+                       "ratio_to_rtt_floor": lead["ticks_per_s"] / rtt["floor_ticks_per_s"],
+                       "ratio_to_fan_out_floor": lead["ticks_per_s"] / fan["rounds_per_s"]}
     print(f"lockstep, 5 follower processes: {lead['ticks_per_s']:.0f} ticks/s over {lead['ticks']} ticks "
-          f"({res['lockstep']['ratio_to_rtt_floor']:.2f} of the round-trip floor); target >= 1000")
+          f"({res['lockstep']['ratio_to_rtt_floor']:.2f} of the round-trip floor, "
+          f"{res['lockstep']['ratio_to_fan_out_floor']:.2f} of the fan-out floor); target >= 1000")
 
-    # planner throughput: node vs in process, same agents and budget
+    # planner throughput, like for like: the same episodes, settings and seed in process and in
+    # the swarm with --plan-barrier (planning while on-line flight waits, as Algorithm 2 does)
     from swarm.params import M1
-    from swarm.trainer import EpisodeReport, LearnerConfig, Trainer
+    from swarm.trainer import LearnerConfig, Trainer
 
-    cfg = LearnerConfig(algorithm="dyna", followers=5, planner_agents=a.planner_agents, episodes=100)
-    tr = Trainer(M1, cfg)
-    for _ in range(3):
-        tr.run_episode()
+    n_ep = a.planner_episodes
+    tr = Trainer(M1, LearnerConfig(algorithm="dyna", followers=5, planner_agents=a.planner_agents, episodes=n_ep))
     ups, secs = 0, 0.0
-    for _ in range(a.planner_episodes):
-        rep = EpisodeReport(tr.episode, 0, 0.0)
-        tr._plan(rep)
-        tr.episode += 1
+    for _ in range(n_ep):
+        rep = tr.run_episode()
         ups += rep.planner_updates
         secs += rep.planner_seconds
     inproc = ups / secs
-    s, peak = swarm(["--episodes", str(a.planner_episodes + 3), "--followers", "5", "--planner-agents",
-                     str(a.planner_agents), "--stride", "1000"], f"bp{os.getpid()}", out, sample=True)
+    common = ["--episodes", str(n_ep), "--followers", "5", "--planner-agents", str(a.planner_agents), "--stride",
+              "1000"]
+    s, peak = swarm([*common, "--plan-barrier"], f"bp{os.getpid()}", out, sample=True)
     node = s["node_summaries"]["planner"]
+    s_conc, _ = swarm(common, f"bc{os.getpid()}", out)
+    conc = s_conc["node_summaries"]["planner"]
     res["planner"] = {"in_process_updates_per_s": inproc, "node_updates_per_s": node["updates_per_s"],
-                      "ratio": node["updates_per_s"] / inproc}
-    print(f"planner: node {node['updates_per_s'] / 1e6:.2f} M updates/s, in process {inproc / 1e6:.2f} M/s "
-          f"-> {res['planner']['ratio']:.2f} (target >= 0.90)")
+                      "ratio": node["updates_per_s"] / inproc, "node_passes": node["passes"],
+                      "concurrent_node_updates_per_s": conc["updates_per_s"], "concurrent_passes": conc["passes"],
+                      "concurrent_ratio": conc["updates_per_s"] / inproc}
+    print(f"planner, {n_ep} episodes x {a.planner_agents:,} agents: node (--plan-barrier) "
+          f"{node['updates_per_s'] / 1e6:.2f} M updates/s over {node['passes']} passes, in process "
+          f"{inproc / 1e6:.2f} M/s -> {res['planner']['ratio']:.2f} (target >= 0.90)")
+    print(f"planner node without the barrier (planning beside the lockstep swarm): {conc['updates_per_s'] / 1e6:.2f} "
+          f"M/s over {conc['passes']} passes -> {res['planner']['concurrent_ratio']:.2f}")
     total_anon = sum(v["RssAnon"] for v in peak.values())
     max_shm = max((v["RssShmem"] for v in peak.values()), default=0)
     res["memory_kb"] = {"per_node": peak, "sum_private_kb": total_anon, "shared_table_kb_max_mapped": max_shm,

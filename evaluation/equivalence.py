@@ -39,7 +39,6 @@ def main(argv: list[str] | None = None) -> int:
     from evaluation.gamma import Evaluator
     from evaluation.stats import format_markdown, paired_rows, two_sample_rows
     from swarm.params import M1
-    from swarm.policy import greedy
     from swarm.trainer import LearnerConfig, Trainer
     from swarm_cli.storage import load_q
 
@@ -50,12 +49,12 @@ def main(argv: list[str] | None = None) -> int:
     tr = Trainer(M1, cfg, bank=ev.bank)
 
     def evaluate(q):
-        g = ev.gamma(greedy(q))
+        g = ev.gamma_q(q)
         return float(g.mean()), float(g.std(ddof=1))
 
     curve_in = tr.run(evaluate)
     t_in = time.perf_counter() - t0
-    g_in = ev.gamma(greedy(tr.q))
+    g_in = ev.gamma_q(tr.q)
     print(f"in process: Γ_Ave {g_in.mean():.3f} after {a.episodes} episodes, {t_in:.0f} s", file=sys.stderr)
 
     run = f"eq{os.getpid()}"
@@ -69,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(res.stderr[-3000:])
     summary = json.loads(res.stdout.strip().splitlines()[-1])
     q_sw, _ = load_q(Path(summary["final_table"]))
-    g_sw = ev.gamma(greedy(q_sw))
+    g_sw = ev.gamma_q(q_sw)
     print(f"swarm: Γ_Ave {g_sw.mean():.3f} after {a.episodes} episodes, {t_sw:.0f} s", file=sys.stderr)
 
     curve_sw = summary["curve"]

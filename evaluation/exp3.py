@@ -63,7 +63,6 @@ def learning_study(out_dir, followers: int, episodes: int, stride: int, seed: in
     from evaluation.gamma import Evaluator
     from evaluation.lossy_learning import burst_faults, train_lossy
     from swarm.params import M1
-    from swarm.policy import greedy
     from swarm.trainer import LearnerConfig
     from swarm_cli.storage import load_q, save_q
 
@@ -95,7 +94,7 @@ def learning_study(out_dir, followers: int, episodes: int, stride: int, seed: in
                     "link": res.link, "mean_staleness": res.mean_staleness, "seconds": res.seconds}
             save_q(path, res.q, meta, force=True)
             q = res.q
-        finals[name] = ev.gamma(greedy(q))
+        finals[name] = ev.gamma_q(q)
         rows.append({"case": name, "gamma_ave": float(finals[name].mean()), "sigma": float(finals[name].std(ddof=1)),
                      "offered": int(meta["link"].get("offered", 0)), "dropped": int(meta["link"].get("dropped", 0)),
                      "mean_staleness": float(meta["mean_staleness"]), "curve": meta["curve"],

@@ -13,23 +13,42 @@ from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
+from numba.extending import overload
 
 from swarm.cost import g as cost_g
 from swarm.grid import pos_index, psi_index
 from swarm.kinematics import fly
 from swarm.params import Cost, Model
-from swarm.policy import check_policy
+from swarm.policy import check_policy, check_q, greedy_action
 from swarm.roll import RollBank, build_bank
 from swarm.state import absolute, relative
 
 from .evalset import EvalSet, LeaderTrack, leader_track, make_evalset
 
 
+def action_of(table, i1, i2, i3, p, qq, c):
+    """The action of cell (i1, i2, i3, p, qq, c): read from an action table (6-D), or the
+    greedy one of a Q-table (7-D), with :func:`swarm.policy.greedy`'s very rule. Flying the
+    Q-table itself gives Γ(greedy(Q)) exactly, without building the 20-M-cell action table
+    (and checking it) for the few cells the controlled set visits."""
+    if table.ndim == 7:
+        return int(greedy_action(table, i1, i2, i3, p, qq, c))
+    return int(table[i1, i2, i3, p, qq, c])
+
+
+@overload(action_of, inline="always")
+def _action_of(table, i1, i2, i3, p, qq, c):
+    if table.ndim == 7:
+        return lambda table, i1, i2, i3, p, qq, c: greedy_action(table, i1, i2, i3, p, qq, c)
+    return lambda table, i1, i2, i3, p, qq, c: table[i1, i2, i3, p, qq, c]
+
+
 @nb.njit(cache=True)
 def fly_one(policy, t, z0, roll0, speed, bank_idx, eta, lx, ly, lpsi, lq, lc, tan_int, g, s_mean, s_sd,
             eta_mean, eta_sd, b1, b2, beta, trace):
-    """Fly the follower of trajectory t under ``policy``; returns Υ_t. Fills ``trace`` (T+1, 4)
-    with (x, y, ψ, roll index) when it has T+1 rows."""
+    """Fly the follower of trajectory t under ``policy`` (an action table, or a Q-table flown
+    greedily: :func:`action_of`); returns Υ_t. Fills ``trace`` (T+1, 4) with (x, y, ψ, roll
+    index) when it has T+1 rows."""
     steps = speed.shape[1]
     x, y, psi = absolute(z0[t, 0], z0[t, 1], z0[t, 2], lx[t, 0], ly[t, 0], lpsi[t, 0])
     p = roll0[t]
@@ -39,7 +58,7 @@ def fly_one(policy, t, z0, roll0, speed, bank_idx, eta, lx, ly, lpsi, lq, lc, ta
     total = 0.0
     for k in range(steps):
         z1, z2, z3 = relative(x, y, psi, lx[t, k], ly[t, k], lpsi[t, k])
-        a = policy[pos_index(z1), pos_index(z2), psi_index(z3), p, lq[t, k], lc[t, k]]
+        a = action_of(policy, pos_index(z1), pos_index(z2), psi_index(z3), p, lq[t, k], lc[t, k])
         s = s_mean + s_sd * speed[t, k]
         ex = eta_mean[0] + eta_sd * eta[t, k, 0]
         ey = eta_mean[1] + eta_sd * eta[t, k, 1]
@@ -100,6 +119,12 @@ class Evaluator:
         """Γ(F): the 1000 values Υ_n for the action table ``policy``."""
         check_policy(policy)
         return fly_all(policy, *self._args())
+
+    def gamma_q(self, q: np.ndarray) -> np.ndarray:
+        """Γ of the greedy policy of the Q-table ``q``: exactly ``gamma(greedy(q))``, but only
+        the cells the controlled set visits are ever read (about 3 times faster)."""
+        check_q(q)
+        return fly_all(q, *self._args())
 
     def trace(self, policy: np.ndarray, t: int) -> tuple[np.ndarray, float]:
         """The follower's (x, y, ψ, roll index) along trajectory t, and its Υ_t."""

@@ -27,7 +27,6 @@ import numpy as np
 from shared.faults import FaultyLink, LinkFaults
 from swarm.lockstep import FollowerBatch
 from swarm.params import Model
-from swarm.policy import greedy
 from swarm.staleness import STRATEGIES, believe, nominal_rows
 from swarm.trainer import LEADER, LearnerConfig, Trainer
 
@@ -82,7 +81,7 @@ def train_lossy(model: Model, cfg: LearnerConfig, evaluator, faults: LinkFaults 
     t0 = time.perf_counter()
 
     def evaluate(e: int) -> None:
-        g = evaluator.gamma(greedy(tr.q))
+        g = evaluator.gamma_q(tr.q)
         curve.append({"episode": e, "gamma_ave": float(g.mean()), "sigma": float(g.std(ddof=1))})
 
     e = 0

@@ -13,7 +13,6 @@ import numpy as np
 from evaluation.evalset import make_evalset
 from evaluation.gamma import Evaluator
 from swarm.params import model_by_name
-from swarm.policy import greedy
 
 from .common import Node, add_common
 from .follower import attach_table
@@ -44,7 +43,7 @@ def run_from_args(args: argparse.Namespace) -> int:
 
     def evaluate(episode: int) -> np.ndarray:
         snap = np.array(table.q)  # a consistent copy; learners keep writing meanwhile
-        g = ev.gamma(greedy(snap))
+        g = ev.gamma_q(snap)
         point = {"episode": episode, "gamma_ave": float(g.mean()), "sigma": float(g.std(ddof=1)), "n": int(g.size)}
         curve.append(point)
         node.put(node.keys.gamma, "gamma", node=node.name, **point)

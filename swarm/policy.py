@@ -13,6 +13,23 @@ import numpy as np
 from .grid import N_ACT, N_ROLL, Q_SHAPE, STATE_SHAPE, TIE_ORDER, valid_mask
 
 
+@nb.njit(cache=True, inline="always")
+def greedy_action(q, i1, i2, i3, p, qq, c):
+    """argmin_a Q(z, a) over the valid a of one cell; ties go to hold, then −15°, then +15°
+    (:data:`swarm.grid.TIE_ORDER`). The one rule of :func:`greedy` and of the evaluation
+    straight from a Q-table (``evaluation.gamma``)."""
+    best = 1
+    bv = q[i1, i2, i3, p, qq, c, 1]
+    for a in (0, 2):
+        if p + a - 1 < 0 or p + a - 1 > N_ROLL - 1:
+            continue
+        v = q[i1, i2, i3, p, qq, c, a]
+        if v < bv:
+            bv = v
+            best = a
+    return best
+
+
 @nb.njit(cache=True, parallel=True)
 def greedy(q):
     """argmin_a Q(z, a) over valid a, for a table shaped (..., 5 [p], 5, 3, 3 [a]).
@@ -27,16 +44,7 @@ def greedy(q):
                 for p in range(n4):
                     for qq in range(n5):
                         for c in range(n6):
-                            best = 1
-                            bv = q[i1, i2, i3, p, qq, c, 1]
-                            for a in (0, 2):
-                                if p + a - 1 < 0 or p + a - 1 > N_ROLL - 1:
-                                    continue
-                                v = q[i1, i2, i3, p, qq, c, a]
-                                if v < bv:
-                                    bv = v
-                                    best = a
-                            out[i1, i2, i3, p, qq, c] = best
+                            out[i1, i2, i3, p, qq, c] = greedy_action(q, i1, i2, i3, p, qq, c)
     return out
 
 
@@ -61,6 +69,43 @@ def random_policy(seed: int) -> np.ndarray:
     return (k + first).astype(np.uint8)
 
 
+@nb.njit(cache=True, parallel=True)
+def policy_fault(actions):
+    """0 if every action of a (..., 5 [p], 5, 9) uint8 table lies in U(r); 1 if one is not an
+    action index {0, 1, 2}; 2 if one leaves the roll range (beyond ±30°). One pass over the
+    table, without temporaries; :func:`policy_fault_ref` is its NumPy reference."""
+    n1, n2, n3, n4, n5, n6 = actions.shape
+    worst = np.zeros(n1, dtype=np.int64)
+    for i1 in nb.prange(n1):
+        w = 0
+        for i2 in range(n2):
+            for i3 in range(n3):
+                for p in range(n4):
+                    for qq in range(n5):
+                        for c in range(n6):
+                            a = actions[i1, i2, i3, p, qq, c]
+                            if a >= N_ACT:
+                                w = 1
+                            elif w == 0 and (p + a < 1 or p + a > N_ROLL):
+                                w = 2
+        worst[i1] = w
+    fault = 0
+    for i1 in range(n1):  # an index outside {0, 1, 2} wins over a roll out of range
+        if worst[i1] == 1:
+            return 1
+        fault = max(fault, worst[i1])
+    return fault
+
+
+def policy_fault_ref(actions: np.ndarray) -> int:
+    """NumPy reference of :func:`policy_fault`."""
+    if actions.max(initial=0) >= N_ACT:
+        return 1
+    p = np.arange(N_ROLL)[None, None, None, :, None, None]
+    new = p + actions.astype(np.int16) - 1
+    return 2 if (new < 0).any() or (new >= N_ROLL).any() else 0
+
+
 def check_policy(actions: np.ndarray) -> np.ndarray:
     """Validate an action table: shape, dtype and that every action lies in U(r)."""
     if not isinstance(actions, np.ndarray) or actions.shape != STATE_SHAPE:
@@ -68,11 +113,10 @@ def check_policy(actions: np.ndarray) -> np.ndarray:
                          f"{getattr(actions, 'shape', type(actions).__name__)}")
     if actions.dtype != np.uint8:
         raise ValueError(f"policy must be uint8, got {actions.dtype}")
-    if actions.max(initial=0) >= N_ACT:
+    fault = policy_fault(actions)
+    if fault == 1:
         raise ValueError("policy holds action indices outside {0, 1, 2}")
-    p = np.arange(N_ROLL)[None, None, None, :, None, None]
-    new = p + actions.astype(np.int16) - 1
-    if (new < 0).any() or (new >= N_ROLL).any():
+    if fault == 2:
         raise ValueError("policy holds actions outside U(r) (beyond ±30°)")
     return actions
 

@@ -192,7 +192,7 @@ def reproduce(exp: str, out_root: Path, quick: bool, seed: int, progress: Callab
     # 3. Γ of every final policy, statistics, tables
     gammas = {"F_DP(6)": g_dp6}
     for label, r in results.items():
-        gammas[label] = ev.gamma(greedy(r["q"]))
+        gammas[label] = ev.gamma_q(r["q"])
     summary = _tables(exp, out, scale, qmeta, gammas, results, bench, two_sample_rows, paired_rows)
     _figures(exp, out, plots, qmeta, ev, gammas, results, bench, dp6, scale)
     summary["seconds"] = time.perf_counter() - t_start

@@ -15,7 +15,6 @@ from typing import Any
 import numpy as np
 
 from swarm.params import Model
-from swarm.policy import greedy
 from swarm.trainer import EpisodeReport, LearnerConfig, Trainer, episodes_to_benchmark
 
 from .storage import save_q
@@ -68,7 +67,7 @@ def train(model: Model, cfg: LearnerConfig, evaluator, q0: np.ndarray | None = N
     last = {"gamma_ave": float("nan")}
 
     def evaluate(q: np.ndarray) -> tuple[float, float]:
-        g = evaluator.gamma(greedy(q))
+        g = evaluator.gamma_q(q)
         return float(g.mean()), float(g.std(ddof=1))
 
     def on_episode(rep: EpisodeReport, point: dict | None) -> None:

@@ -34,7 +34,7 @@ from swarm.grid import (
     wrap_angle,
     wrap_angle_ref,
 )
-from swarm.policy import check_policy, greedy, greedy_ref, random_policy
+from swarm.policy import check_policy, greedy, greedy_ref, policy_fault, policy_fault_ref, random_policy
 
 B1, B2, BETA = 40.0, 65.0, 0.05
 DEG = math.pi / 180.0
@@ -312,6 +312,24 @@ def test_check_policy():
     ok[:, :, :, 4] = 0
     ok[:, :, :, 0] = 2
     assert check_policy(ok) is ok
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_policy_fault_kernel_agrees_with_reference(seed):
+    """The one-pass numba check (policy_fault) against its NumPy reference, on seeded valid
+    tables with seeded faults injected: none, a bad index, a roll out of range, or both."""
+    rng = np.random.default_rng(seed)
+    a = random_policy(seed)
+    kind = seed % 4
+    if kind in (1, 3):  # an index outside {0, 1, 2} somewhere
+        a[tuple(int(rng.integers(n)) for n in STATE_SHAPE)] = int(rng.integers(3, 256))
+    if kind in (2, 3):  # −15° from −30° or +15° from +30°
+        cell = [int(rng.integers(n)) for n in STATE_SHAPE]
+        cell[3] = int(rng.choice([0, 4]))
+        a[tuple(cell)] = 0 if cell[3] == 0 else 2
+    expected = {0: 0, 1: 1, 2: 2, 3: 1}[kind]
+    assert policy_fault_ref(a) == expected
+    assert policy_fault(a) == expected
 
 
 def test_random_policy_valid_deterministic_and_seeded():

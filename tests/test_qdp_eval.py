@@ -12,10 +12,10 @@ import pytest
 from evaluation.evalset import choose_command, make_evalset
 from evaluation.gamma import Evaluator, fly_one_ref
 from swarm.cost import g_ref
-from swarm.grid import N_ACT, N_PSI, N_ROLL, N_X, PSI_STEP, X_VALUES, valid_mask
+from swarm.grid import N_ACT, N_PSI, N_ROLL, N_X, PSI_STEP, Q_SHAPE, X_VALUES, valid_mask
 from swarm.kinematics import fly_ref
 from swarm.params import M1, M2
-from swarm.policy import greedy_ref, random_policy
+from swarm.policy import greedy, greedy_ref, random_policy
 from swarm.qdp import (
     N_SLICES,
     QDPConfig,
@@ -337,6 +337,20 @@ def test_trace_matches_gamma(evaluators, name):
         assert ups == pytest.approx(np.mean(costs), rel=1e-9)
     with pytest.raises(ValueError):
         ev.trace(pol, 1000)
+
+
+@pytest.mark.parametrize("name", ["M1", "M2"])
+def test_gamma_of_a_q_table_is_gamma_of_its_greedy_policy(evaluators, name):
+    """Flying a Q-table greedily (gamma_q, only the visited cells) gives exactly Γ of its
+    greedy action table, ties included: tables of few distinct values tie often."""
+    ev = evaluators[name]
+    rng = np.random.default_rng(11)
+    for q in (rng.random(Q_SHAPE, dtype=np.float32),
+              rng.integers(0, 2, size=Q_SHAPE).astype(np.float32),  # ties in most cells
+              np.zeros(Q_SHAPE, dtype=np.float32)):
+        np.testing.assert_array_equal(ev.gamma_q(q), ev.gamma(greedy(q)))
+    with pytest.raises(ValueError):
+        ev.gamma_q(np.zeros(Q_SHAPE[:-1], dtype=np.float32))
 
 
 def test_gamma_rejects_invalid_policy(evaluators):
