@@ -178,8 +178,8 @@ def swarm(args: list[str], run: str, out: str, sample: bool = False) -> tuple[di
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--episodes", type=int, default=40)
-    ap.add_argument("--planner-agents", type=int, default=200_000)
-    ap.add_argument("--planner-episodes", type=int, default=12)
+    ap.add_argument("--planner-agents", type=int, default=2_000_000)
+    ap.add_argument("--planner-episodes", type=int, default=6)
     a = ap.parse_args()
     out = tempfile.mkdtemp(prefix="bench-swarm-")
     res: dict = {}
