@@ -22,7 +22,15 @@ from evaluation.gamma import Evaluator, fly_one_ref
 from swarm.cost import g, g_ref
 from swarm.kinematics import fly, fly_ref
 from swarm.params import M1
-from swarm.policy import greedy, greedy_cell_ref, greedy_ref, random_policy
+from swarm.policy import (
+    check_policy,
+    greedy,
+    greedy_cell_ref,
+    greedy_ref,
+    policy_fault,
+    policy_fault_ref,
+    random_policy,
+)
 from swarm.qdp import (
     QDPConfig,
     ValueIteration,
@@ -156,6 +164,24 @@ def main() -> None:
                                            "speedup": per_cell * q.size / 3 / gr_s}
     print(f"{'  ... vs plain-Python cells':28s} reference {per_cell * 1e6:.1f} µs per cell × {q.size // 3} cells = "
           f"{per_cell * q.size / 3:.0f} s   speed-up {per_cell * q.size / 3 / gr_s:.0f}x")
+
+    # the check of an action table: one numba pass against its NumPy reference
+    pol_q = greedy(q)
+    policy_fault(pol_q)
+    pf_s = best_of(lambda: policy_fault(pol_q), args.repeat)
+    pf_ref = best_of(lambda: policy_fault_ref(pol_q), 1)
+    report("policy check (U(r))", pf_s, pf_ref, "vectorised NumPy reference")
+
+    # Γ of a Q-table's greedy policy: flown from the table (visited cells only) against
+    # building the action table, checking it and flying it, same table, same run
+    qe = rng.standard_normal((61, 61, 24, 5, 5, 3, 3)).astype(np.float32)
+    ev.gamma_q(qe)
+    gq_s = best_of(lambda: ev.gamma_q(qe), args.repeat)
+    full_s = best_of(lambda: ev.gamma(check_policy(greedy(qe))), args.repeat)
+    assert np.array_equal(ev.gamma_q(qe), ev.gamma(greedy(qe)))
+    res["gamma of a Q-table"] = {"gamma_q_s": gq_s, "greedy_check_gamma_s": full_s, "ratio": full_s / gq_s}
+    print(f"{'Γ of a Q-table (gamma_q)':28s} {gq_s * 1e3:8.1f} ms   greedy + check + Γ {full_s * 1e3:8.1f} ms   "
+          f"-> {full_s / gq_s:.2f}x (identical Γ)")
 
     kernels = [k for k in res if "speedup" in res[k]]
     res["summary"] = {
