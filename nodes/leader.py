@@ -150,6 +150,25 @@ def open_table(name: str, run: str, *, create: bool, resume: bool, checkpoint: s
                      + (f" and no checkpoint {checkpoint}" if checkpoint else " (and no --checkpoint)"))
 
 
+RESUME_WAIT = 5.0
+"""With --resume, how long a leader waits for the crashed leader's liveliness token to go [s]."""
+
+
+def other_leaders(node: Node, wait: float = 0.0) -> list[str]:
+    """Names of the other leaders of this run that this node can see alive (their liveliness
+    tokens), asked before its own token is declared. With ``wait`` > 0, asks again until they
+    have gone or ``wait`` seconds have passed (a crashed leader's token goes once its peers see
+    its links close)."""
+    t_end = time.monotonic() + wait
+    while True:
+        names = sorted({str(r.ok.key_expr).rsplit("/", 1)[-1]
+                        for r in node.session.liveliness().get(node.keys.alive_role("leader"), timeout=1.0)
+                        if r.ok is not None} - {node.name})
+        if not names or time.monotonic() >= t_end:
+            return names
+        time.sleep(0.2)
+
+
 def run_from_args(args: argparse.Namespace) -> int:
     check_args(args)
     model = model_by_name(args.model)
@@ -166,6 +185,12 @@ def run_from_args(args: argparse.Namespace) -> int:
             print(f"[leader] resuming run {args.run} at episode {first} ({how} table {args.table})", file=sys.stderr)
     try:
         node = Node(args, "leader")
+        rivals = other_leaders(node, wait=RESUME_WAIT if args.resume else 0.0)
+        if rivals:
+            node.close()
+            raise SystemExit(f"swarm node leader: another leader of run {args.run} is alive ({', '.join(rivals)}): "
+                             "stop it first; two leaders would drive one clock" + (
+                                 f" (waited {RESUME_WAIT:g} s for it to go)" if args.resume else ""))
     except BaseException:
         if table is not None:
             table.close()

@@ -100,3 +100,44 @@ def test_ctrl_c_stops_every_node_and_removes_the_segment(tmp_path):
     left = subprocess.run(["pgrep", "-af", f"--run {run}"], capture_output=True, text=True).stdout
     assert [line for line in left.splitlines() if "pgrep" not in line] == []
     assert not Path(f"/dev/shm/flocking-{run}").exists()
+
+
+def test_a_second_leader_of_a_running_run_is_refused():
+    """Two leaders would drive one clock: a leader that sees another leader of its run alive
+    refuses to start (a clear message, exit 1), and the first one runs on untouched; a leader
+    of another run on the same network starts."""
+    run = f"two{os.getpid()}"
+    table = f"flocking-{run}"
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = _node("router", "--listen", ep)
+    procs = []
+    try:
+        assert json.loads(router.stdout.readline())["role"] == "router"
+        client = ["--zenoh-mode", "client", "--zenoh-connect", ep]
+        first = _node("leader", "--run", run, *client, "--table", table, "--create-table", "--episodes", "1",
+                      "--steps", "3", "--wait-followers", "1", "--startup-timeout", "60")
+        procs.append(first)
+        deadline = time.time() + 30
+        while not Path(f"/dev/shm/{table}").exists() and time.time() < deadline:
+            time.sleep(0.1)
+        time.sleep(1.5)  # its token is declared once its session is up
+        second = _node("leader", "--run", run, *client, "--episodes", "1", "--steps", "3", "--node", "leader-b")
+        procs.append(second)
+        _, err = second.communicate(timeout=60)
+        assert second.returncode == 1, err[-2000:]
+        assert "another leader of run" in err and "two leaders would drive one clock" in err
+        assert first.poll() is None  # the first one is still waiting for its follower
+        assert Path(f"/dev/shm/{table}").exists()
+        other = _node("leader", "--run", run + "x", *client, "--episodes", "1", "--steps", "2")
+        procs.append(other)
+        out, err = other.communicate(timeout=60)
+        assert other.returncode == 0, err[-2000:]
+        assert _last_json(out)["episodes"] == 1
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+                p.wait(timeout=15)
+        router.terminate()
+        router.wait(timeout=10)
+    assert not Path(f"/dev/shm/{table}").exists()
