@@ -232,6 +232,8 @@ def compare(policies, baseline, model_name, confidence, markdown, csv_path, subs
               help="Internal model: the (3.22) mean, or the most recent samples (future work 2).")
 @click.option("--episodes", type=click.IntRange(1), default=1000, show_default=True, help="Episodes of 30 steps.")
 @click.option("--epsilon", type=click.FloatRange(0, 1), default=0.1, show_default=True, help="ε of ε-greedy.")
+@click.option("--alpha-params", default="120,3,0.005", show_default=True, metavar="RHO,P,FLOOR",
+              help="ϱ, p and ς of the variable α (3.18): α = max(min(1, (|δ|/ϱ)^p), ς).")
 @click.option("--seed", type=click.IntRange(0), default=0, show_default=True, help="Seed of the run.")
 @click.option("--init", "init_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Start from the Q-table of this file (e.g. an Experiment I result for Experiment II).")
@@ -246,8 +248,8 @@ def compare(policies, baseline, model_name, confidence, markdown, csv_path, subs
 @eval_options
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary as the last line.")
 def train(algorithm, alpha, model_name, followers, planner_agents, planner_budget, model_kind, episodes, epsilon,
-          seed, init_path, stride, benchmark_addr, threads, output, force, substeps, eval_seed, trajectories, steps,
-          start, as_json):
+          alpha_params, seed, init_path, stride, benchmark_addr, threads, output, force, substeps, eval_seed,
+          trajectories, steps, start, as_json):
     """Train Q-flocking or Dyna-Q-flocking in process, with a learning curve of Γ_Ave.
 
     The greedy policy is flown on the controlled set at the start of every STRIDE-th
@@ -261,9 +263,14 @@ def train(algorithm, alpha, model_name, followers, planner_agents, planner_budge
 
     model = build_model(model_name, substeps)
     try:
+        rho, power, floor = (float(v) for v in alpha_params.split(","))
+    except ValueError:
+        raise click.BadParameter(f"expected three numbers RHO,P,FLOOR, got {alpha_params!r}",
+                                 param_hint="--alpha-params") from None
+    try:
         cfg = LearnerConfig(algorithm=algorithm, alpha=alpha, followers=followers or 0, planner_agents=planner_agents,
                             planner_budget=planner_budget, model_kind=model_kind, episodes=episodes, epsilon=epsilon,
-                            seed=seed)
+                            seed=seed, rho=rho, power=power, floor=floor)
         set_threads(threads)
     except ValueError as exc:
         raise click.BadParameter(str(exc)) from None

@@ -14,8 +14,22 @@ import pytest
     (["node", "recorder", "--run", "r1", "--out", "/proc/no/such/dir/x.mcap"], "No such file or directory"),
     (["up", "--faults", "x = 1"], "unknown fault settings"),
     (["train", "--alpha", "2", "--episodes", "1"], "alpha must be in (0, 1]"),
+    (["train", "--alpha-params", "120,3", "--episodes", "1"], "expected three numbers RHO,P,FLOOR"),
+    (["train", "--alpha-params", "120,0.5,0.005", "--episodes", "1"], "power >= 1"),
 ])
 def test_bad_values_get_a_clear_error(args, words):
     r = subprocess.run([sys.executable, "-m", "swarm_cli.main", *args], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2, r.stderr
     assert words in r.stderr and "Traceback" not in r.stderr
+
+
+def test_train_keeps_the_variable_alpha_parameters_it_was_given(tmp_path):
+    from swarm_cli.storage import load_q
+
+    out = tmp_path / "fq.npz"
+    r = subprocess.run([sys.executable, "-m", "swarm_cli.main", "train", "--alpha-params", "60,2,0.01",
+                        "--followers", "20", "--episodes", "2", "--trajectories", "4", "--steps", "5", "-o", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    _, meta = load_q(out)
+    assert (meta["learner"]["rho"], meta["learner"]["power"], meta["learner"]["floor"]) == (60.0, 2.0, 0.01)
