@@ -23,7 +23,6 @@ from swarm.cost import g, g_ref
 from swarm.kinematics import fly, fly_ref
 from swarm.params import M1
 from swarm.policy import (
-    check_policy,
     greedy,
     greedy_cell_ref,
     greedy_ref,
@@ -177,7 +176,7 @@ def main() -> None:
     qe = rng.standard_normal((61, 61, 24, 5, 5, 3, 3)).astype(np.float32)
     ev.gamma_q(qe)
     gq_s = best_of(lambda: ev.gamma_q(qe), args.repeat)
-    full_s = best_of(lambda: ev.gamma(check_policy(greedy(qe))), args.repeat)
+    full_s = best_of(lambda: ev.gamma(greedy(qe)), args.repeat)  # gamma checks the table
     assert np.array_equal(ev.gamma_q(qe), ev.gamma(greedy(qe)))
     res["gamma of a Q-table"] = {"gamma_q_s": gq_s, "greedy_check_gamma_s": full_s, "ratio": full_s / gq_s}
     print(f"{'Γ of a Q-table (gamma_q)':28s} {gq_s * 1e3:8.1f} ms   greedy + check + Γ {full_s * 1e3:8.1f} ms   "

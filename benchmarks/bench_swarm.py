@@ -93,34 +93,39 @@ os._exit(0)
 
 
 def fan_floor(n_echo: int = 5, rounds: int = 3000) -> dict[str, float]:
-    """Rounds per second of ping → ``n_echo`` pongs (each echo answers from its callback)."""
+    """Rounds per second of ping → ``n_echo`` pongs (each echo answers from its callback).
+    Each ping carries its round's number and only pongs of the current round count."""
     import zenoh
 
     from shared.session import SessionSpec, build_config, free_port
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     s = zenoh.open(build_config(SessionSpec(listen=(ep,))))
-    lock, got, done = threading.Lock(), [0], threading.Event()
+    lock, state, done = threading.Lock(), {"round": b"", "got": 0}, threading.Event()
 
-    def on_pong(_smp) -> None:
+    def on_pong(smp) -> None:
         with lock:
-            got[0] += 1
-            if got[0] >= n_echo:
-                done.set()
+            if smp.payload.to_bytes() == state["round"]:
+                state["got"] += 1
+                if state["got"] >= n_echo:
+                    done.set()
 
     sub = s.declare_subscriber("bench/fan/pong/*", on_pong)
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     kids = [subprocess.Popen([sys.executable, "-c", FAN_ECHO, ep, str(i)], stdin=subprocess.PIPE,
                              stdout=subprocess.PIPE, text=True, env=env) for i in range(n_echo)]
     for k in kids:
-        k.stdout.readline()
+        if k.stdout.readline().strip() != "ready":
+            raise SystemExit(f"an echo process failed to start (exit {k.wait(10)})")
     pub = s.declare_publisher("bench/fan/ping")
+    seq = [0]
 
     def one(timeout: float) -> bool:
+        seq[0] += 1
         with lock:
-            got[0] = 0
+            state["round"], state["got"] = b"%d" % seq[0], 0
             done.clear()
-        pub.put(b"{}")
+        pub.put(state["round"])
         return done.wait(timeout)
 
     t_end = time.time() + 15
@@ -136,6 +141,8 @@ def fan_floor(n_echo: int = 5, rounds: int = 3000) -> dict[str, float]:
         k.wait(10)
     sub.undeclare()
     s.close()
+    if complete < rounds:
+        raise SystemExit(f"fan-out floor: only {complete} of {rounds} rounds heard all {n_echo} echoes")
     return {"echo_processes": n_echo, "rounds": rounds, "complete": complete, "rounds_per_s": rounds / dt}
 
 

@@ -161,9 +161,11 @@ def other_leaders(node: Node, wait: float = 0.0) -> list[str]:
     its links close)."""
     t_end = time.monotonic() + wait
     while True:
+        # this node's own token is declared later (ready()): any token seen is another leader's,
+        # whatever its name (`swarm up` and a restarted leader both use the name "leader")
         names = sorted({str(r.ok.key_expr).rsplit("/", 1)[-1]
                         for r in node.session.liveliness().get(node.keys.alive_role("leader"), timeout=1.0)
-                        if r.ok is not None} - {node.name})
+                        if r.ok is not None})
         if not names or time.monotonic() >= t_end:
             return names
         time.sleep(0.2)

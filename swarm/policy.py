@@ -71,7 +71,7 @@ def random_policy(seed: int) -> np.ndarray:
 
 @nb.njit(cache=True, parallel=True)
 def policy_fault(actions):
-    """0 if every action of a (..., 5 [p], 5, 9) uint8 table lies in U(r); 1 if one is not an
+    """0 if every action of a (61, 61, 24, 5 [p], 5, 3) uint8 table lies in U(r); 1 if one is not an
     action index {0, 1, 2}; 2 if one leaves the roll range (beyond ±30°). One pass over the
     table, without temporaries; :func:`policy_fault_ref` is its NumPy reference."""
     n1, n2, n3, n4, n5, n6 = actions.shape

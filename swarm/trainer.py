@@ -7,6 +7,7 @@ and calls back for evaluation and progress. Files, the CLI and Ctrl-C handling l
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
@@ -87,7 +88,8 @@ class LearnerConfig:
             v = getattr(self, name)
             if not 0 <= v <= 1:
                 raise ValueError(f"{name} must be in [0, 1], got {v!r}")
-        if not (self.rho > 0 and self.power >= 1 and 0 < self.floor <= 1):
+        if not (math.isfinite(self.rho) and math.isfinite(self.power) and self.rho > 0 and self.power >= 1
+                and 0 < self.floor <= 1):
             raise ValueError("need rho > 0, power >= 1 and 0 < floor <= 1 for (3.18)")
         if not 0 <= self.epsilon <= 1:
             raise ValueError(f"epsilon must be in [0, 1], got {self.epsilon!r}")

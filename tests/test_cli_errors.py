@@ -16,6 +16,8 @@ import pytest
     (["train", "--alpha", "2", "--episodes", "1"], "alpha must be in (0, 1]"),
     (["train", "--alpha-params", "120,3", "--episodes", "1"], "expected three numbers RHO,P,FLOOR"),
     (["train", "--alpha-params", "120,0.5,0.005", "--episodes", "1"], "power >= 1"),
+    (["train", "--alpha-params", "inf,3,0.005", "--episodes", "1"], "rho > 0"),
+    (["train", "--alpha", "0.1", "--alpha-params", "60,3,0.005", "--episodes", "1"], "only to the variable α"),
 ])
 def test_bad_values_get_a_clear_error(args, words):
     r = subprocess.run([sys.executable, "-m", "swarm_cli.main", *args], capture_output=True, text=True, timeout=120)

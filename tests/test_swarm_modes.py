@@ -117,10 +117,19 @@ def test_a_second_leader_of_a_running_run_is_refused():
         first = _node("leader", "--run", run, *client, "--table", table, "--create-table", "--episodes", "1",
                       "--steps", "3", "--wait-followers", "1", "--startup-timeout", "60")
         procs.append(first)
-        deadline = time.time() + 30
-        while not Path(f"/dev/shm/{table}").exists() and time.time() < deadline:
-            time.sleep(0.1)
-        time.sleep(1.5)  # its token is declared once its session is up
+        # wait until the first leader's liveliness token can be seen through the router
+        from shared.session import SessionSpec, open_session
+
+        watcher = open_session(SessionSpec(mode="client", connect=(ep,), listen=()))
+        try:
+            deadline = time.time() + 60
+            while time.time() < deadline and not [
+                    r for r in watcher.liveliness().get(f"flock/{run}/alive/leader/*", timeout=1.0) if r.ok]:
+                time.sleep(0.2)
+            else:
+                assert time.time() < deadline, "the first leader's token never appeared"
+        finally:
+            watcher.close()
         second = _node("leader", "--run", run, *client, "--episodes", "1", "--steps", "3", "--node", "leader-b")
         procs.append(second)
         _, err = second.communicate(timeout=60)
