@@ -353,6 +353,21 @@ def test_gamma_of_a_q_table_is_gamma_of_its_greedy_policy(evaluators, name):
         ev.gamma_q(np.zeros(Q_SHAPE[:-1], dtype=np.float32))
 
 
+def test_gamma_q_with_nans_and_on_a_strided_view(evaluators):
+    """The same rule for NaN values (a NaN never wins a comparison, in both) and for a table
+    that is a non-contiguous view (as of a larger array)."""
+    ev = evaluators["M1"]
+    rng = np.random.default_rng(12)
+    q = rng.random(Q_SHAPE, dtype=np.float32)
+    q[rng.random(Q_SHAPE) < 0.3] = np.nan
+    np.testing.assert_array_equal(ev.gamma_q(q), ev.gamma(greedy(q)))
+    wide = np.zeros((*Q_SHAPE[:-1], 2 * Q_SHAPE[-1]), dtype=np.float32)
+    wide[..., ::2] = rng.integers(0, 3, size=Q_SHAPE)
+    view = wide[..., ::2]
+    assert not view.flags.c_contiguous
+    np.testing.assert_array_equal(ev.gamma_q(view), ev.gamma(greedy(np.ascontiguousarray(view))))
+
+
 def test_gamma_rejects_invalid_policy(evaluators):
     bad = np.ones((N_X, N_X, N_PSI, N_ROLL, N_ROLL, N_ACT), dtype=np.uint8)
     bad[..., 0, :, :] = 0
