@@ -373,9 +373,11 @@ def test_followers_end_when_every_clock_message_is_lost_and_delays_are_delivered
         assert clock["offered"] == 2 * EPISODES + 1 == clock["dropped"] and clock["delivered"] == 0
     lt = by[("planner", "leader/transition")]
     assert lt["offered"] == EPISODES * STEPS and lt["delayed"] == lt["offered"] and lt["balanced"]
-    # only the last ones can stay in flight: no tick comes after them (about two; the planner sees
-    # the ticks on another key, which Zenoh delivers on another thread, so it may be one or two off)
-    assert lt["pending"] < STEPS and lt["delivered"] == lt["offered"] - lt["pending"] > 0
+    # only the last episode's can stay in flight: no tick comes after them. Usually about two, but
+    # the planner sees the ticks on another key, which Zenoh delivers on another thread; while it
+    # plans (its kernel holds the GIL) both queue up, and if that episode's ticks are taken in
+    # before its transitions, all of them wait for ticks that never come (seen once in CI)
+    assert lt["pending"] <= STEPS and lt["delivered"] == lt["offered"] - lt["pending"] > 0
     for i in range(2):
         ft = by[("planner", f"follower/follower-{i}/transition")]
         assert ft["unit"] == "ms" and ft["delayed"] == ft["offered"] > 0 and ft["balanced"]
