@@ -80,70 +80,14 @@ def zenoh_rtt(n: int = 2000) -> dict[str, float]:
             "samples": len(rtts)}
 
 
-FAN_ECHO = """
-import os, sys, zenoh
-from shared.session import SessionSpec, build_config
-s = zenoh.open(build_config(SessionSpec(listen=("tcp/127.0.0.1:0",), connect=(sys.argv[1],))))
-pub = s.declare_publisher("bench/fan/pong/" + sys.argv[2])
-sub = s.declare_subscriber("bench/fan/ping", lambda smp: pub.put(smp.payload.to_bytes()))
-print("ready", flush=True)
-sys.stdin.read()
-os._exit(0)
-"""
-
-
 def fan_floor(n_echo: int = 5, rounds: int = 3000) -> dict[str, float]:
-    """Rounds per second of ping → ``n_echo`` pongs (each echo answers from its callback).
-    Each ping carries its round's number and only pongs of the current round count."""
-    import zenoh
+    """Rounds per second of ping → ``n_echo`` pongs, each echo answering from its callback
+    with no decoding and no work (benchmarks/fan_variants.py, variant ``none``)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from fan_variants import measure
 
-    from shared.session import SessionSpec, build_config, free_port
-
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    s = zenoh.open(build_config(SessionSpec(listen=(ep,))))
-    lock, state, done = threading.Lock(), {"round": b"", "got": 0}, threading.Event()
-
-    def on_pong(smp) -> None:
-        with lock:
-            if smp.payload.to_bytes() == state["round"]:
-                state["got"] += 1
-                if state["got"] >= n_echo:
-                    done.set()
-
-    sub = s.declare_subscriber("bench/fan/pong/*", on_pong)
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    kids = [subprocess.Popen([sys.executable, "-c", FAN_ECHO, ep, str(i)], stdin=subprocess.PIPE,
-                             stdout=subprocess.PIPE, text=True, env=env) for i in range(n_echo)]
-    for k in kids:
-        if k.stdout.readline().strip() != "ready":
-            raise SystemExit(f"an echo process failed to start (exit {k.wait(10)})")
-    pub = s.declare_publisher("bench/fan/ping")
-    seq = [0]
-
-    def one(timeout: float) -> bool:
-        seq[0] += 1
-        with lock:
-            state["round"], state["got"] = b"%d" % seq[0], 0
-            done.clear()
-        pub.put(state["round"])
-        return done.wait(timeout)
-
-    t_end = time.time() + 15
-    while time.time() < t_end and not one(0.2):  # until every route is up
-        pass
-    for _ in range(200):  # warm-up
-        one(1.0)
-    t0 = time.perf_counter()
-    complete = sum(one(1.0) for _ in range(rounds))
-    dt = time.perf_counter() - t0
-    for k in kids:
-        k.stdin.close()
-        k.wait(10)
-    sub.undeclare()
-    s.close()
-    if complete < rounds:
-        raise SystemExit(f"fan-out floor: only {complete} of {rounds} rounds heard all {n_echo} echoes")
-    return {"echo_processes": n_echo, "rounds": rounds, "complete": complete, "rounds_per_s": rounds / dt}
+    return {"echo_processes": n_echo, "rounds": rounds, "complete": rounds,
+            "rounds_per_s": measure("none", n_echo, rounds)}
 
 
 def rss_sampler(run: str, stop: threading.Event, peak: dict) -> None:

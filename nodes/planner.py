@@ -37,21 +37,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model-kind", choices=["mean", "samples"], default="mean", help="Internal model kind.")
 
 
-def warm_up(tr: Trainer) -> None:
-    """Fly one simulated leader and follower on a scratch table (calloc'd: only the pages it
-    touches are mapped), so that numba compiles or loads the planner's kernels now and not
-    inside the first pass's time; the shared table and the internal models are not touched."""
-    from swarm.trainer import PLANNER, PLANNER_LEADER
-
-    table = tr.flat
-    tr.flat = np.zeros(table.shape, dtype=table.dtype)
-    try:
-        leader = tr._fly_leader(PLANNER_LEADER, use_model=True)
-        tr._fly_followers(PLANNER, leader, 0, 1, True, tr._no_record)
-    finally:
-        tr.flat = table
-
-
 def run_from_args(args: argparse.Namespace) -> int:
     model = model_by_name(args.model)
     cfg = LearnerConfig(algorithm="dyna", alpha=args.alpha, epsilon=args.epsilon, followers=5,
@@ -62,7 +47,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     tr = Trainer(model, cfg, q=table.q)
     node.subscribe(node.keys.transitions, "transition")
     node.subscribe(node.keys.clock, "clock")
-    warm_up(tr)  # compile (or load) the planner's kernels before its first pass is timed
+    tr.warm_up_planner()  # compile (or load) the planner's kernels before its first pass is timed
     node.ready()
     pending_f: list[list[float]] = []
     pending_l: list[list[float]] = []

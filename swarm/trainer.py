@@ -263,6 +263,19 @@ class Trainer:
         rep.seconds = time.perf_counter() - t0
         return rep
 
+    def warm_up_planner(self) -> None:
+        """Fly one simulated leader and follower on a scratch table (calloc'd: only the pages it
+        touches are mapped), so that numba compiles or loads the planner's kernels now and not
+        inside the first pass's time (the planner node); the table and the internal models are
+        not touched."""
+        table = self.flat
+        self.flat = np.zeros(table.shape, dtype=table.dtype)
+        try:
+            leader = self._fly_leader(PLANNER_LEADER, use_model=True)
+            self._fly_followers(PLANNER, leader, 0, 1, True, self._no_record)
+        finally:
+            self.flat = table
+
     def _plan(self, rep: EpisodeReport) -> None:
         c = self.cfg
         t0 = time.perf_counter()

@@ -684,15 +684,13 @@ def test_internal_model_shapes():
     assert valid == 13 and valid * SECTORS == 130
 
 
-def test_the_planner_nodes_warm_up_touches_neither_table_nor_models():
-    """nodes.planner.warm_up flies on a scratch table: the shared table, the internal models
-    and the table view the kernels write into are as they were."""
-    from nodes.planner import warm_up
-
+def test_the_planner_warm_up_touches_neither_table_nor_models():
+    """Trainer.warm_up_planner (the planner node's) flies on a scratch table: the shared table,
+    the internal models and the table view the kernels write into are as they were."""
     tr = Trainer(M1, LearnerConfig(algorithm="dyna", followers=5, planner_agents=50, episodes=3))
     tr.run_episode()  # a table and models with something in them
     q0, mf, ml = tr.q.copy(), tr.model_f.sub.copy(), tr.model_l.sub.copy()
-    warm_up(tr)
+    tr.warm_up_planner()
     assert np.array_equal(tr.q, q0) and np.array_equal(tr.model_f.sub, mf) and np.array_equal(tr.model_l.sub, ml)
     assert np.shares_memory(tr.flat, tr.q)
     tr.run_episode()
