@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 from shared.session import free_port
@@ -21,14 +22,35 @@ def _last_json(text: str) -> dict:
     return json.loads([line for line in text.strip().splitlines() if line.startswith("{")][-1])
 
 
+@contextmanager
+def _router():
+    """A router node on a free loopback port; yields (endpoint, list of processes to stop). On
+    leaving, every process still running is stopped (SIGTERM, so that a leader removes the table
+    it created; SIGKILL after 15 s) and the router must end cleanly."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = _node("router", "--listen", ep)
+    procs: list[subprocess.Popen] = []
+    try:
+        assert json.loads(router.stdout.readline())["role"] == "router"
+        yield ep, procs
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(timeout=15)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait(timeout=15)
+        router.terminate()
+        router.wait(timeout=10)
+    assert router.returncode == 0
+
+
 def test_router_clients_and_realtime_clock():
     run = f"rt{os.getpid()}"
     table = f"flocking-{run}"
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = _node("router", "--listen", ep)
-    procs = []
-    try:
-        assert json.loads(router.stdout.readline())["role"] == "router"
+    with _router() as (ep, procs):
         client = ["--run", run, "--zenoh-mode", "client", "--zenoh-connect", ep]
         speed, steps = 40.0, 10
         leader = _node("leader", *client, "--table", table, "--create-table", "--episodes", "2", "--steps", str(steps),
@@ -50,13 +72,6 @@ def test_router_clients_and_realtime_clock():
         # every tick reached the follower through the router
         assert fs["ticks"] == 2 * (steps + 1) and fs["rejected"] == 0
         assert not Path(f"/dev/shm/{table}").exists()
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-        router.terminate()
-        router.wait(timeout=10)
-    assert router.returncode == 0
 
 
 def test_a_swarm_with_half_its_leader_broadcasts_lost_and_5_ticks_late_completes(tmp_path):
@@ -102,34 +117,32 @@ def test_ctrl_c_stops_every_node_and_removes_the_segment(tmp_path):
     assert not Path(f"/dev/shm/flocking-{run}").exists()
 
 
+def _wait_for_token(ep: str, key: str, timeout: float = 60.0) -> None:
+    """Wait until a liveliness token matching ``key`` can be seen through the router at ``ep``."""
+    from shared.session import SessionSpec, open_session
+
+    watcher = open_session(SessionSpec(mode="client", connect=(ep,), listen=()))
+    try:
+        deadline = time.time() + timeout
+        while not [r for r in watcher.liveliness().get(key, timeout=1.0) if r.ok]:
+            assert time.time() < deadline, f"no liveliness token {key} within {timeout:g} s"
+            time.sleep(0.2)
+    finally:
+        watcher.close()
+
+
 def test_a_second_leader_of_a_running_run_is_refused():
     """Two leaders would drive one clock: a leader that sees another leader of its run alive
     refuses to start (a clear message, exit 1), and the first one runs on untouched; a leader
     of another run on the same network starts."""
     run = f"two{os.getpid()}"
     table = f"flocking-{run}"
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = _node("router", "--listen", ep)
-    procs = []
-    try:
-        assert json.loads(router.stdout.readline())["role"] == "router"
+    with _router() as (ep, procs):
         client = ["--zenoh-mode", "client", "--zenoh-connect", ep]
         first = _node("leader", "--run", run, *client, "--table", table, "--create-table", "--episodes", "1",
                       "--steps", "3", "--wait-followers", "1", "--startup-timeout", "60")
         procs.append(first)
-        # wait until the first leader's liveliness token can be seen through the router
-        from shared.session import SessionSpec, open_session
-
-        watcher = open_session(SessionSpec(mode="client", connect=(ep,), listen=()))
-        try:
-            deadline = time.time() + 60
-            while time.time() < deadline and not [
-                    r for r in watcher.liveliness().get(f"flock/{run}/alive/leader/*", timeout=1.0) if r.ok]:
-                time.sleep(0.2)
-            else:
-                assert time.time() < deadline, "the first leader's token never appeared"
-        finally:
-            watcher.close()
+        _wait_for_token(ep, f"flock/{run}/alive/leader/*")
         second = _node("leader", "--run", run, *client, "--episodes", "1", "--steps", "3", "--node", "leader-b")
         procs.append(second)
         _, err = second.communicate(timeout=60)
@@ -142,11 +155,4 @@ def test_a_second_leader_of_a_running_run_is_refused():
         out, err = other.communicate(timeout=60)
         assert other.returncode == 0, err[-2000:]
         assert _last_json(out)["episodes"] == 1
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.terminate()
-                p.wait(timeout=15)
-        router.terminate()
-        router.wait(timeout=10)
     assert not Path(f"/dev/shm/{table}").exists()
