@@ -122,7 +122,8 @@ class Evaluator:
 
     def gamma_q(self, q: np.ndarray) -> np.ndarray:
         """Γ of the greedy policy of the Q-table ``q``: exactly ``gamma(greedy(q))``, but only
-        the cells the controlled set visits are ever read (about 3 times faster)."""
+        the cells the controlled set visits are ever read: no action table is built or checked
+        (docs/benchmarks.md: 24.5 ms against 33.6 ms for greedy + check + Γ)."""
         check_q(q)
         return fly_all(q, *self._args())
 

@@ -267,7 +267,8 @@ def train(algorithm, alpha, model_name, followers, planner_agents, planner_budge
     except ValueError:
         raise click.BadParameter(f"expected three numbers RHO,P,FLOOR, got {alpha_params!r}",
                                  param_hint="--alpha-params") from None
-    if alpha != "var" and click.get_current_context().get_parameter_source("alpha_params").name != "DEFAULT":
+    if alpha != "var" and (click.get_current_context().get_parameter_source("alpha_params")
+                           is not click.core.ParameterSource.DEFAULT):
         raise click.BadParameter("applies only to the variable α (--alpha var)", param_hint="--alpha-params")
     try:
         cfg = LearnerConfig(algorithm=algorithm, alpha=alpha, followers=followers or 0, planner_agents=planner_agents,
