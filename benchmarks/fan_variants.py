@@ -65,6 +65,9 @@ def on_ping(smp):
         ack.put(struct.pack("<iii", e, k, 1))
         if variant == "binary2":
             p_state.put(struct.pack("<iii16d", e, k, 0, *([1.0] * 16)))
+        elif variant == "binary3":
+            p_state.put(struct.pack("<iii8d", e, k, 0, *([1.0] * 8)))
+            p_tr.put(struct.pack("<iii8d", e, k, 0, *([1.0] * 8)))
 
 sub = s.declare_subscriber("bench/fv/ping", on_ping)
 print("ready", flush=True)
@@ -148,7 +151,7 @@ def main() -> None:
     ap.add_argument("--echoes", type=int, default=5)
     a = ap.parse_args()
     res = {}
-    for v in ("none", "json3", "json1", "binary2", "binary1"):
+    for v in ("none", "json3", "json1", "binary3", "binary2", "binary1"):
         res[v] = measure(v, a.echoes, a.rounds)
         print(f"{v:8s} {res[v]:7.0f} rounds/s  ({res[v] / res['none']:.2f} of the bare fan-out)", flush=True)
     print(json.dumps({"echoes": a.echoes, "rounds": a.rounds, "rounds_per_s": res}))

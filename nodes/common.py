@@ -21,7 +21,7 @@ import zenoh
 
 from shared.faults import FaultConfig, ReceivingLinks, load_config
 from shared.keys import Keys, check_node, check_run
-from shared.messages import LINKS_PER_MESSAGE, MessageError, decode, encode
+from shared.messages import LINKS_PER_MESSAGE, WIRES, MessageError, decode, encode, encode_wire
 from shared.session import open_session, spec_from
 
 PUB_QOS = {"congestion_control": zenoh.CongestionControl.BLOCK}
@@ -45,6 +45,10 @@ def add_common(p: argparse.ArgumentParser, role: str) -> None:
     p.add_argument("--zenoh-config", default=None,
                    help="A Zenoh config file, used unchanged (TLS, authentication, ...) but for a mode or endpoints "
                         "given as well; env FLOCK_ZENOH_CONFIG.")
+    p.add_argument("--wire", choices=WIRES, default=None,
+                   help="Encoding of the tick's messages (leader_state, follower_state, transition, ack): the "
+                        "documented binary layout (default) or JSON; every node reads both (shared/messages.py); "
+                        "env FLOCK_WIRE.")
     p.add_argument("--faults", default=None,
                    help="Faults injected where this node receives (TOML file or inline TOML, see shared/faults.py; "
                         "default: env FLOCK_FAULTS). The recorder is never faulted.")
@@ -57,6 +61,15 @@ def load_faults(source: str | None) -> FaultConfig:
         return load_config(source)
     except (ValueError, OSError) as exc:
         raise SystemExit(f"bad fault configuration: {exc}") from None
+
+
+def wire_of(flag: str | None, env: dict[str, str] | None = None) -> str:
+    """The encoding of the tick's messages: ``--wire``, else ``FLOCK_WIRE``, else binary."""
+    env = os.environ if env is None else env
+    wire = flag or env.get("FLOCK_WIRE") or "binary"
+    if wire not in WIRES:
+        raise SystemExit(f"FLOCK_WIRE must be one of {', '.join(WIRES)}, got {wire!r}")
+    return wire
 
 
 def add_model_args(p: argparse.ArgumentParser) -> None:
@@ -75,6 +88,7 @@ class Node:
         self.name = check_node(args.node or f"{role}-{os.getpid()}")
         self.keys = Keys(self.run)
         self.faults = load_faults(getattr(args, "faults", None))
+        self.wire = wire_of(getattr(args, "wire", None))
         spec = spec_from(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect, args.zenoh_config)
         self.session = open_session(spec)
         self.token = None
@@ -117,7 +131,7 @@ class Node:
         return self._pubs[key]
 
     def put(self, key: str, schema: str, **fields: Any) -> None:
-        self.publisher(key).put(encode(schema, self.run, **fields))
+        self.publisher(key).put(encode_wire(self.wire, schema, self.run, **fields))
         self.counters[f"sent_{schema}"] += 1
         if schema == "leader_state":  # the leader's own tick is the time of its links in ticks
             self.links.advance_tick(fields["episode"], fields["tick"])

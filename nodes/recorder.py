@@ -3,8 +3,10 @@
 It subscribes to ``flock/<run>/**`` and writes each received sample to an MCAP file, one
 channel per key expression (topic = key), message encoding ``json``, each channel carrying
 the JSON Schema of its message (``shared.messages.SCHEMAS[schema_of(key)]``, encoding
-``jsonschema``, each schema registered once). Payloads are written byte for byte as received,
-but only after :func:`shared.messages.decode` has accepted them; rejected samples are counted
+``jsonschema``, each schema registered once). JSON payloads are written byte for byte as
+received, and binary ones (the tick's messages, ``shared.messages``) as the compact JSON of the
+object they decode to, but only after :func:`shared.messages.decode` has accepted them; so every
+message in the file is JSON of its channel's schema. Rejected samples are counted
 per reason (the first of each reason is logged to stderr) and not written. Liveliness changes
 under ``flock/<run>/alive/**`` go to the topic ``flock/<run>/_liveliness`` (schema
 :data:`LIVELINESS_SCHEMA`).
@@ -39,7 +41,7 @@ import zenoh
 from mcap.writer import CompressionType, Writer
 
 from shared.keys import Keys, check_node, check_run, node_of, schema_of
-from shared.messages import SCHEMAS, MessageError, decode, encode
+from shared.messages import BINARY_MARK, SCHEMAS, MessageError, decode, encode
 
 CHUNK_SIZE = 32 * 1024
 """Bytes of messages per MCAP chunk: the most a crash can lose."""
@@ -56,9 +58,13 @@ QUEUE_MAX = 200_000
 _STOP = object()
 
 
+BINARY_PREFIX = bytes((BINARY_MARK,))
+
+
 def reject_reason(exc: MessageError) -> str:
-    """A short category of a :class:`MessageError`: ``json``, ``nonfinite``, ``schema``,
-    ``version``, ``run``, ``range``, ``size``, ``empty`` or ``invalid`` (types, fields)."""
+    """A short category of a :class:`MessageError`: ``json``, ``binary`` (a malformed binary
+    message), ``nonfinite``, ``schema``, ``version``, ``run``, ``range``, ``size``, ``empty`` or
+    ``invalid`` (types, fields)."""
     text = str(exc)
     if "exceeds" in text and "bytes" in text:
         return "size"
@@ -68,9 +74,11 @@ def reject_reason(exc: MessageError) -> str:
         return "nonfinite"
     if text.startswith("not UTF-8 JSON"):
         return "json"
+    if text.startswith("binary"):
+        return "binary"
     if text.startswith("unknown schema version"):
         return "version"
-    if text.startswith(("expected schema", "unknown schema ")):
+    if text.startswith(("expected schema", "unknown schema ")) or "has no binary encoding" in text:
         return "schema"
     if text.startswith("foreign run id"):
         return "run"
@@ -346,6 +354,8 @@ class Recorder:
             self._reject(reject_reason(exc), key, str(exc))
             return
         cid = self._channel(key, schema, SCHEMAS[schema], {"node": node_of(key), "schema": schema})
+        if payload[:1] == BINARY_PREFIX:  # the binary encoding: its decoded object, as JSON
+            payload = json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
         self._write(cid, key, t, payload)
         self.written += 1
         if schema == "clock" and msg.get("phase") == "done" and self.done_at is None:

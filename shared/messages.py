@@ -1,7 +1,9 @@
 """Versioned message schemas of the swarm, and their encoding.
 
-Every message is one UTF-8 JSON object (RFC 8259): no pickle, nothing language-specific,
-so a plain zenoh subscriber in any language can decode every topic from this file alone.
+Every message is one UTF-8 JSON object (RFC 8259), or, for the four messages of every tick,
+the fixed binary layout documented at the end of this docstring: no pickle, nothing
+language-specific, so a plain zenoh subscriber in any language can decode every topic from
+this file alone.
 Each schema below is a JSON Schema (draft 2020-12) document; the recorder registers the
 same documents as the MCAP channels' schemas. Every message carries
 
@@ -14,6 +16,28 @@ types, finiteness and ranges, and raises :class:`MessageError` on anything else.
 are radians, positions metres, times seconds. Roll and command fields are indices on C
 and on the relative actions (see ``swarm/grid.py``): ``roll`` 0..4 is −30°..+30°,
 ``command``/``action`` 0..2 is −15°, hold, +15° relative to the current roll.
+
+**The binary encoding of the tick's messages.** The four messages sent at every tick
+(``leader_state``, ``follower_state``, ``transition``, ``ack``) also have a fixed binary
+layout (:data:`BINARY_LAYOUTS`), which the nodes send by default (``--wire binary``, or
+``FLOCK_WIRE``): it spares about 10 µs of JSON work per message on the tick's path
+(docs/benchmarks.md). It is as language-neutral as the JSON: little-endian, no padding, and
+
+    offset 0   u8      0xB1, the mark of this encoding (never the first byte of UTF-8 text,
+                       so a receiver tells the two encodings apart by the first byte)
+    offset 1   u8      schema code (:data:`BINARY_CODES`: 1 leader_state, 2 follower_state,
+                       3 transition, 4 ack)
+    offset 2   u8      schema version (:data:`VERSION`)
+    offset 3   u8      length R of the run id, then R bytes of the run id (ASCII)
+    then       u8      length N of the node name, then N bytes (ASCII): follower_state,
+                       transition and ack only
+    then       the fields of the schema, in the order and with the struct codes of
+               :data:`BINARY_LAYOUTS` (``I`` u32, ``B`` u8, ``d`` IEEE-754 float64); booleans
+               are u8 0 or 1, and the ``agent`` of a transition is u8 0 (leader) or 1 (follower)
+
+and nothing after. :func:`decode` accepts either encoding for these four schemas and applies
+the same checks to both (the decoded object is the one the JSON would give); the recorder
+writes every message as JSON (a binary one is written as the JSON of its decoded object).
 """
 
 from __future__ import annotations
@@ -22,6 +46,7 @@ import functools
 import json
 import math
 import re
+import struct
 from collections.abc import Callable
 from typing import Any
 
@@ -306,6 +331,113 @@ def validate(obj: Any, schema: str, run: str | None = None) -> dict[str, Any]:
     return obj
 
 
+BINARY_MARK = 0xB1
+"""First byte of a message in the binary encoding."""
+BINARY_CODES = {"leader_state": 1, "follower_state": 2, "transition": 3, "ack": 4}
+"""Schema codes of the binary encoding (byte 1)."""
+BINARY_LAYOUTS: dict[str, tuple[tuple[str, str], ...]] = {
+    "leader_state": (("episode", "I"), ("tick", "I"), ("x", "d"), ("y", "d"), ("psi", "d"), ("roll", "B"),
+                     ("command", "B"), ("time", "d")),
+    "follower_state": (("follower", "I"), ("episode", "I"), ("tick", "I"), ("x", "d"), ("y", "d"), ("psi", "d"),
+                       ("roll", "B"), ("z1", "d"), ("z2", "d"), ("z3", "d"), ("cost", "d"), ("learning", "B"),
+                       ("leader_tick", "I"), ("staleness", "I")),
+    "transition": (("agent", "B"), ("follower", "I"), ("episode", "I"), ("tick", "I"), ("x", "d"), ("y", "d"),
+                   ("psi", "d"), ("roll", "B"), ("action", "B"), ("x2", "d"), ("y2", "d"), ("psi2", "d"),
+                   ("end_roll", "d")),
+    "ack": (("episode", "I"), ("tick", "I"), ("followers", "I"), ("learning", "I")),
+}
+"""The fields of each binary message after its header, in order, with their struct codes."""
+WIRES = ("binary", "json")
+_HAS_NODE = {"follower_state", "transition", "ack"}
+_AGENTS = ("leader", "follower")
+_STRUCTS = {name: struct.Struct("<" + "".join(c for _, c in lay)) for name, lay in BINARY_LAYOUTS.items()}
+_NAMES = {name: tuple(f for f, _ in lay) for name, lay in BINARY_LAYOUTS.items()}
+_SCHEMA_OF_CODE = {c: name for name, c in BINARY_CODES.items()}
+
+
+def _ascii(value: Any, what: str) -> bytes:
+    try:
+        b = value.encode("ascii")
+    except (AttributeError, UnicodeEncodeError):
+        raise MessageError(f"{what} {value!r} is not ASCII text") from None
+    if not 0 < len(b) < 256:
+        raise MessageError(f"{what} {value!r} has no length that fits one byte")
+    return b
+
+
+def pack(schema: str, run: str, **fields: Any) -> bytes:
+    """Build, validate and encode one message in the binary encoding (module docstring);
+    only the schemas of :data:`BINARY_LAYOUTS`."""
+    if schema not in BINARY_LAYOUTS:
+        raise MessageError(f"schema {schema!r} has no binary encoding (it is sent as JSON)")
+    obj = {"schema": schema, "v": VERSION, "run": run, **fields}
+    validate(obj, schema, run)
+    r = _ascii(run, "run id")
+    head = bytes((BINARY_MARK, BINARY_CODES[schema], VERSION, len(r))) + r
+    if schema in _HAS_NODE:
+        n = _ascii(fields["node"], "node name")
+        head += bytes((len(n),)) + n
+    values = [fields[f] for f in _NAMES[schema]]
+    if schema == "transition":
+        values[0] = _AGENTS.index(values[0])
+    try:
+        return head + _STRUCTS[schema].pack(*values)
+    except struct.error as exc:  # an integer beyond u32 (the JSON has no such limit)
+        raise MessageError(f"{schema}: a field does not fit the binary encoding ({exc})") from None
+
+
+def _unpack(data: bytes, schema: str, run: str | None) -> dict[str, Any]:
+    """The object of one binary message (checked by :func:`validate` afterwards)."""
+    if len(data) < 4:
+        raise MessageError(f"binary message of {len(data)} bytes is shorter than its header")
+    name = _SCHEMA_OF_CODE.get(data[1])
+    if name is None:
+        raise MessageError(f"binary message with unknown schema code {data[1]}")
+    if name != schema:
+        raise MessageError(f"expected schema {schema!r}, got {name!r}")
+    if data[2] != VERSION:
+        raise MessageError(f"unknown schema version {data[2]} (this node reads {VERSION})")
+    at = 4 + data[3]
+    try:
+        run_id = data[4:at].decode("ascii")
+    except UnicodeDecodeError:
+        raise MessageError("binary message: the run id is not ASCII") from None
+    obj: dict[str, Any] = {"schema": name, "v": VERSION, "run": run_id}
+    if run is not None and run_id != run:
+        raise MessageError(f"foreign run id {run_id!r}")
+    if name in _HAS_NODE:
+        if at >= len(data):
+            raise MessageError("binary message ends before its node name")
+        end = at + 1 + data[at]
+        try:
+            obj["node"] = data[at + 1:end].decode("ascii")
+        except UnicodeDecodeError:
+            raise MessageError("binary message: the node name is not ASCII") from None
+        at = end
+    st = _STRUCTS[name]
+    if len(data) - at != st.size:
+        raise MessageError(f"binary {name}: {len(data) - at} bytes of fields, expected {st.size}")
+    values = st.unpack_from(data, at)
+    fields = dict(zip(_NAMES[name], values))
+    if name == "transition":
+        if values[0] > 1:
+            raise MessageError(f"binary transition: agent code {values[0]} is not 0 (leader) or 1 (follower)")
+        fields["agent"] = _AGENTS[values[0]]
+    if name == "follower_state":
+        if values[11] > 1:
+            raise MessageError(f"binary follower_state: learning {values[11]} is not 0 or 1")
+        fields["learning"] = bool(values[11])
+    obj.update(fields)
+    return obj
+
+
+def encode_wire(wire: str, schema: str, run: str, **fields: Any) -> bytes:
+    """:func:`pack` for ``wire`` "binary" and a schema that has a binary layout, else :func:`encode`."""
+    if wire == "binary" and schema in BINARY_LAYOUTS:
+        return pack(schema, run, **fields)
+    return encode(schema, run, **fields)
+
+
 def encode(schema: str, run: str, **fields: Any) -> bytes:
     """Build, validate and encode one message."""
     obj = {"schema": schema, "v": VERSION, "run": run, **fields}
@@ -314,11 +446,16 @@ def encode(schema: str, run: str, **fields: Any) -> bytes:
 
 
 def decode(data: bytes | bytearray | memoryview, schema: str, run: str | None = None) -> dict[str, Any]:
-    """Decode and validate one received message; raises :class:`MessageError`."""
+    """Decode and validate one received message, JSON or (for the schemas of
+    :data:`BINARY_LAYOUTS`) binary; raises :class:`MessageError`."""
     if len(data) > MAX_BYTES:
         raise MessageError(f"message of {len(data)} bytes exceeds {MAX_BYTES}")
     if len(data) == 0:
         raise MessageError("empty message")
+    if data[0] == BINARY_MARK:
+        if schema not in BINARY_LAYOUTS:
+            raise MessageError(f"schema {schema!r} has no binary encoding, but the message is binary")
+        return validate(_unpack(bytes(data), schema, run), schema, run)
     try:
         obj = json.loads(bytes(data).decode("utf-8"), parse_constant=_reject_constant)
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:

@@ -77,10 +77,14 @@ def node(role, node_args):
                                  "for the loopback endpoints the launcher assigns (in the file's protocol, e.g. tls).")
 @click.option("--staleness", type=click.Choice(["hold", "dead-reckon"]), default="hold", show_default=True,
               help="What followers believe about the leader when its newest broadcast is old.")
+@click.option("--wire", type=click.Choice(["binary", "json"]), default=None,
+              help="Encoding of the tick's messages (leader_state, follower_state, transition, ack) between nodes: "
+                   "the documented binary layout (default) or JSON (shared/messages.py); env FLOCK_WIRE. The "
+                   "recording is JSON either way.")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary (with every node's pid) as the last line.")
 def up(episodes, followers, count, model_name, seed, alpha, planner_agents, planner_budget, planner_mode, plan_barrier,
        clock, speed, stride, baseline, run_id, out_dir, no_recorder, no_evaluator, deadline, faults, zenoh_config,
-       staleness, as_json):
+       staleness, wire, as_json):
     """Launch a whole swarm on this machine: leader, followers, planner, evaluator, recorder.
 
     Every node is its own process, talking over Zenoh (peers on loopback, no router, no
@@ -112,6 +116,8 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
         load_config(faults)  # --faults, or FLOCK_FAULTS, which every node inherits
     except (ValueError, OSError) as exc:
         raise click.BadParameter(f"{exc}", param_hint="--faults" if faults else "FLOCK_FAULTS") from None
+    if wire is None and os.environ.get("FLOCK_WIRE", "binary") not in ("binary", "json"):
+        raise click.BadParameter(f"must be binary or json, got {os.environ['FLOCK_WIRE']!r}", param_hint="FLOCK_WIRE")
     if zenoh_config is not None:
         from shared.session import config_protocol
 
@@ -124,7 +130,7 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
                    planner_budget=planner_budget, planner_mode=planner_mode, plan_barrier=plan_barrier, clock=clock,
                    speed=speed, stride=stride,
                    baseline=baseline, out=out_dir, recorder=not no_recorder, evaluator=not no_evaluator, faults=faults,
-                   staleness=staleness, deadline=deadline, zenoh_config=zenoh_config)
+                   staleness=staleness, deadline=deadline, zenoh_config=zenoh_config, wire=wire)
     summary = launch(cfg, progress)
     curve = summary.get("curve") or []
     if curve:

@@ -43,6 +43,8 @@ class UpConfig:
     speed: float = 1.0
     deadline: float = 2.0
     zenoh_config: Path | None = None
+    wire: str | None = None
+    """Encoding of the tick's messages (None: FLOCK_WIRE, else binary), given to every node."""
     stride: int = 1
     baseline: str | None = None
     out: Path = Path("runs")
@@ -125,7 +127,7 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
                                "out": str(out)}
     t0 = time.perf_counter()
     stopped_by_user = False
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", **({"FLOCK_WIRE": cfg.wire} if cfg.wire else {})}
     try:
         # the leader listens; start it first so the others have an endpoint to connect to
         for role, name, args in [("leader", "leader", leader_args), *specs]:

@@ -22,7 +22,7 @@ import pytest
 import zenoh
 
 from shared.keys import Keys, schema_of
-from shared.messages import decode
+from shared.messages import BINARY_LAYOUTS, decode
 from shared.session import SessionSpec, free_port, open_session
 
 REPO = Path(__file__).resolve().parents[1]
@@ -202,18 +202,26 @@ def test_wrong_or_missing_credentials_neither_receive_nor_join(usrpwd_run):
     assert acks == {Keys(run).ack("follower-0")}
 
 
-def test_every_payload_on_the_wire_is_json_of_its_schema_not_pickle(usrpwd_run):
+def test_every_payload_on_the_wire_is_json_or_the_documented_binary_of_its_schema_not_pickle(usrpwd_run):
+    from test_messages import _doc_decode  # the decoder written from the documentation alone
+
     run = usrpwd_run["run"]
     samples = usrpwd_run["taps"]["right"]
-    schemas = set()
+    schemas, binary = set(), set()
     for key, kind, payload in samples:
         assert kind.endswith("PUT"), (key, kind)
         assert not payload.startswith(b"\x80"), key  # the opcode that opens every pickle of protocol >= 2
-        assert payload[:1] == b"{", (key, payload[:40])  # a JSON object, nothing else
         schema = schema_of(key)
-        msg = decode(payload, schema, run)  # UTF-8 JSON, valid against the schema of its key
-        assert msg == json.loads(payload)
+        msg = decode(payload, schema, run)  # valid against the schema of its key
+        if schema in BINARY_LAYOUTS:  # the tick's messages: the binary layout (the default wire)
+            assert payload[:1] == b"\xb1", (key, payload[:40])
+            assert msg == _doc_decode(payload)  # as a client reading only the documentation decodes it
+            binary.add(schema)
+        else:
+            assert payload[:1] == b"{", (key, payload[:40])  # a JSON object, nothing else
+            assert msg == json.loads(payload)
         schemas.add(schema)
+    assert binary == set(BINARY_LAYOUTS)
     # every kind of message of a run went by
     assert schemas == {"leader_state", "transition", "clock", "follower_state", "ack", "gamma", "status",
                        "link_counts"}

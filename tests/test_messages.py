@@ -11,7 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from shared.keys import Keys, node_of, schema_of
-from shared.messages import MAX_BYTES, SCHEMAS, VERSION, MessageError, decode, encode
+from shared.messages import (BINARY_CODES, BINARY_LAYOUTS, MAX_BYTES, SCHEMAS, VERSION, MessageError, decode, encode,
+                             encode_wire, pack)
 
 RUN = "r1"
 VALID = {
@@ -162,3 +163,144 @@ def test_the_compiled_validator_rejects_what_the_reference_rejects():
     for bad in ({**good, "roll": 7}, {**good, "x": "1"}, {**good, "tick": True}, {**good, "more": 1}):
         ours = _verdict(lambda b=bad: validate(b, "leader_state", RUN))
         assert ours is not None and ours == _verdict(lambda b=bad: _check(b, SCHEMAS["leader_state"], "leader_state"))
+
+
+# --- the binary encoding of the tick's messages ------------------------------------------
+
+# the layouts as the module docstring documents them, written out here independently of
+# shared.messages.BINARY_LAYOUTS: a client that reads only the documentation decodes this way
+DOC_LAYOUT = {
+    "leader_state": (1, False, "<IIdddBBd", ("episode", "tick", "x", "y", "psi", "roll", "command", "time")),
+    "follower_state": (2, True, "<IIIdddBddddBII", ("follower", "episode", "tick", "x", "y", "psi", "roll", "z1",
+                                                    "z2", "z3", "cost", "learning", "leader_tick", "staleness")),
+    "transition": (3, True, "<BIIIdddBBdddd", ("agent", "follower", "episode", "tick", "x", "y", "psi", "roll",
+                                               "action", "x2", "y2", "psi2", "end_roll")),
+    "ack": (4, True, "<IIII", ("episode", "tick", "followers", "learning")),
+}
+
+
+def _doc_decode(data: bytes) -> dict:
+    import struct
+
+    assert data[0] == 0xB1
+    schema = {v[0]: k for k, v in DOC_LAYOUT.items()}[data[1]]
+    code, has_node, fmt, names = DOC_LAYOUT[schema]
+    out = {"schema": schema, "v": data[2]}
+    at = 4 + data[3]
+    out["run"] = data[4:at].decode("ascii")
+    if has_node:
+        out["node"] = data[at + 1:at + 1 + data[at]].decode("ascii")
+        at += 1 + data[at]
+    assert len(data) - at == struct.calcsize(fmt)
+    out.update(zip(names, struct.unpack(fmt, data[at:])))
+    if schema == "transition":
+        out["agent"] = ("leader", "follower")[out["agent"]]
+    if schema == "follower_state":
+        out["learning"] = bool(out["learning"])
+    return out
+
+
+@pytest.mark.parametrize("schema", sorted(BINARY_LAYOUTS))
+def test_binary_messages_round_trip_and_decode_from_the_documentation_alone(schema):
+    fields = VALID[schema]
+    data = pack(schema, RUN, **fields)
+    assert data[:1] == b"\xb1" and data[1] == BINARY_CODES[schema]
+    as_json = decode(encode(schema, RUN, **fields), schema, RUN)
+    assert decode(data, schema, RUN) == as_json == {"schema": schema, "v": VERSION, "run": RUN, **fields}
+    assert _doc_decode(data) == as_json
+    assert len(data) < len(encode(schema, RUN, **fields)) / 2
+    assert encode_wire("binary", schema, RUN, **fields) == data
+    assert encode_wire("json", schema, RUN, **fields) == encode(schema, RUN, **fields)
+
+
+def test_only_the_tick_messages_have_a_binary_encoding():
+    assert set(BINARY_LAYOUTS) == {"leader_state", "follower_state", "transition", "ack"}
+    assert encode_wire("binary", "clock", RUN, **VALID["clock"]) == encode("clock", RUN, **VALID["clock"])
+    with pytest.raises(MessageError, match="no binary encoding"):
+        pack("clock", RUN, **VALID["clock"])
+    fake_clock = b"\xb1\x01\x01" + bytes((len(RUN),)) + RUN.encode() + b"\x00" * 46
+    with pytest.raises(MessageError, match="no binary encoding"):
+        decode(fake_clock, "clock", RUN)
+
+
+def test_pack_refuses_what_encode_refuses_and_what_does_not_fit():
+    with pytest.raises(MessageError):
+        pack("leader_state", RUN, **{**VALID["leader_state"], "x": math.nan})
+    with pytest.raises(MessageError):
+        pack("leader_state", RUN, **{**VALID["leader_state"], "command": 3})
+    with pytest.raises(MessageError, match="does not fit"):
+        pack("ack", RUN, **{**VALID["ack"], "tick": 2 ** 32})
+    assert decode(encode("ack", RUN, **{**VALID["ack"], "tick": 2 ** 32}), "ack", RUN)["tick"] == 2 ** 32
+
+
+@pytest.mark.parametrize("schema", sorted(BINARY_LAYOUTS))
+def test_hostile_binary_variants_are_rejected(schema):
+    import struct
+
+    good = pack(schema, RUN, **VALID[schema])
+    head = 4 + len(RUN) + (1 + len(VALID[schema].get("node", "")) if "node" in VALID[schema] else 0)
+    code, _, fmt, names = DOC_LAYOUT[schema]
+    values = list(struct.unpack(fmt, good[head:]))
+
+    def with_field(name, value):
+        v = list(values)
+        v[names.index(name)] = value
+        return good[:head] + struct.pack(fmt, *v)
+
+    bad = [good[:3], good[:head], good[:-1], good + b"\x00",
+           good[:1] + bytes((9,)) + good[2:],                       # unknown schema code
+           good[:1] + bytes((code % 4 + 1,)) + good[2:],            # another schema's code
+           good[:2] + bytes((VERSION + 1,)) + good[3:],             # unknown version
+           pack(schema, "other", **VALID[schema]),                  # foreign run
+           good[:4] + b"\xff" + good[5:]]                           # run id not ASCII
+    if "x" in names:
+        bad.append(with_field("x", math.nan))
+    if "roll" in names:
+        bad.append(with_field("roll", 5))
+    if schema == "transition":
+        bad.append(with_field("agent", 2))
+    if schema == "follower_state":
+        bad.append(with_field("learning", 2))
+        bad.append(with_field("cost", -1.0))
+    for data in bad:
+        with pytest.raises(MessageError):
+            decode(data, schema, RUN)
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.sampled_from(sorted(BINARY_LAYOUTS)), st.data())
+def test_mutated_binary_messages_raise_only_message_errors(schema, data):
+    raw = bytearray(pack(schema, RUN, **VALID[schema]))
+    for _ in range(data.draw(st.integers(1, 4))):
+        i = data.draw(st.integers(0, len(raw) - 1))
+        raw[i] = data.draw(st.integers(0, 255))
+    if data.draw(st.booleans()):
+        raw = raw[:data.draw(st.integers(0, len(raw)))]
+    try:
+        out = decode(bytes(raw), schema, RUN)
+    except MessageError:
+        return
+    # whatever gets through satisfies the schema, in both encodings
+    fields = {k: v for k, v in out.items() if k not in ("schema", "v", "run")}
+    assert decode(pack(schema, RUN, **fields), schema, RUN) == out == decode(encode(schema, RUN, **fields), schema,
+                                                                              RUN)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=200), st.sampled_from(sorted(SCHEMAS)))
+def test_random_binary_marked_bytes_raise_only_message_errors(data, schema):
+    try:
+        out = decode(b"\xb1" + data, schema, RUN)
+    except MessageError:
+        return
+    assert out["schema"] == schema and out["run"] == RUN
+
+
+def test_the_wire_comes_from_the_flag_then_the_environment():
+    from nodes.common import wire_of
+
+    assert wire_of(None, {}) == "binary"
+    assert wire_of(None, {"FLOCK_WIRE": "json"}) == "json"
+    assert wire_of("binary", {"FLOCK_WIRE": "json"}) == "binary"
+    with pytest.raises(SystemExit, match="FLOCK_WIRE"):
+        wire_of(None, {"FLOCK_WIRE": "pickle"})

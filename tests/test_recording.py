@@ -354,3 +354,34 @@ def test_cli_stops_on_sigterm_and_prints_summary(tmp_path):
     before = out.read_bytes()
     assert recmod.main(["--run", "clitest", "--out", str(out)]) == 2
     assert out.read_bytes() == before
+
+
+def test_binary_messages_are_recorded_as_the_json_of_what_they_decode_to(tmp_path):
+    from shared.messages import pack
+
+    path = tmp_path / "wire.mcap"
+    t0 = 1_700_000_000_000_000_000
+    rec = recmod.Recorder(RUN, path, None, flush_interval=None)
+    rec.start()
+    sent = []
+    for i in range(6):
+        enc = pack if i % 2 else encode  # the two encodings interleaved on one topic
+        sent.append((K.leader_state, enc("leader_state", RUN, **leader_fields(i))))
+        sent.append((K.follower_state("f1"), enc("follower_state", RUN, **follower_fields("f1", 0, i))))
+        sent.append((K.leader_transition, enc("transition", RUN, **transition_fields(i))))
+    for n, (key, data) in enumerate(sent):
+        rec.feed(key, data, t0 + n)
+    rec.feed(K.leader_state, pack("leader_state", RUN, **leader_fields(9))[:-1], t0 + 100)  # truncated
+    s = rec.stop()
+    assert s["messages"] == len(sent) and s["rejected_by"] == {"binary": 1}
+    full = read_recording(path)
+    got = [(topic, m) for topic, td in full.topics.items() for _, m in td.messages]
+    assert len(got) == len(sent)
+    by_topic: dict[str, list] = {}
+    for key, data in sent:
+        by_topic.setdefault(key, []).append(decode(data, schema_of(key), RUN))
+    for topic, td in full.topics.items():  # read back as plain JSON, equal to what was sent
+        assert [m for _, m in td.messages] == by_topic[topic], topic
+    with open(path, "rb") as f:
+        for _, _, message in make_reader(f).iter_messages():
+            assert message.data[:1] == b"{"
