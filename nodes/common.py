@@ -13,6 +13,7 @@ import signal
 import sys
 import threading
 import time
+import traceback
 from collections import Counter
 from collections.abc import Callable
 from typing import Any
@@ -96,11 +97,14 @@ class Node:
         self.rejected: Counter = Counter()
         self._first_reject_logged = False
         self.stop = threading.Event()
+        self.error: BaseException | None = None
+        """The exception that stopped a :meth:`subscribe` handler, if any."""
         self.inbox: queue.Queue = queue.Queue()
         self._subs: list = []
         self._pubs: dict[str, Any] = {}
         self._status_pub = self.session.declare_publisher(self.keys.status(self.name), **PUB_QOS)
-        self.links = ReceivingLinks(self.faults, self.name, role, self.keys.base, self.inbox.put)
+        self._direct: dict[str, Callable[[dict, str], None]] = {}
+        self.links = ReceivingLinks(self.faults, self.name, role, self.keys.base, self._deliver)
         """The receiving end of every link of this node (faults and counters)."""
         self._links_pub = self.session.declare_publisher(self.keys.links(self.name), **PUB_QOS)
         self._leader_gone_since: float | None = None
@@ -145,8 +149,9 @@ class Node:
                                        links=rows[i:i + LINKS_PER_MESSAGE]))
 
     def status(self, state: str) -> None:
-        counters = {k: float(v) for k, v in self.counters.items()}
-        counters.update({f"rejected_{k}": float(v) for k, v in self.rejected.items()})
+        # dict() copies in one step: a handler thread may add counters meanwhile
+        counters = {k: float(v) for k, v in dict(self.counters).items()}
+        counters.update({f"rejected_{k}": float(v) for k, v in dict(self.rejected).items()})
         self._status_pub.put(encode("status", self.run, node=self.name, role=self.role, pid=os.getpid(),
                                     state=state, counters=counters, time=time.time()))
 
@@ -161,12 +166,21 @@ class Node:
                 print(f"[{self.name}] rejected a {schema} message on {sample.key_expr}: {exc}", file=sys.stderr)
             return None
 
-    def subscribe(self, key: str, schema: str, tag: str | None = None, faults: bool = True) -> None:
+    def subscribe(self, key: str, schema: str, tag: str | None = None, faults: bool = True,
+                  handler: Callable[[dict, str], None] | None = None):
         """Validated messages of ``key`` land in :attr:`inbox` as (tag, message, key), through the
         receiving end of their link (:attr:`links`): each concrete key received is one link,
         faulted as the configuration says. ``faults=False``: straight to the inbox, for a link
-        the node drives itself (:meth:`ReceivingLinks.manual`)."""
+        the node drives itself (:meth:`ReceivingLinks.manual`).
+
+        ``handler``: instead of the inbox, ``handler(message, key)`` is called on the thread that
+        delivers the message (the subscription's Zenoh callback thread, or for a message a faulty
+        link held back, the links' thread), which spares the main thread one wake per message on
+        the tick's path. An exception in it is printed, kept in :attr:`error` and stops the node.
+        Returns the subscriber."""
         tag = tag or schema
+        if handler is not None:
+            self._direct[tag] = handler
 
         def cb(sample) -> None:
             msg = self._decode(sample, schema)
@@ -178,9 +192,31 @@ class Node:
             if faults:
                 self.links.offer(k, msg, (tag, msg, k))
             else:
-                self.inbox.put((tag, msg, k))
+                self._deliver((tag, msg, k))
 
-        self._subs.append(self.session.declare_subscriber(key, cb))
+        sub = self.session.declare_subscriber(key, cb)
+        self._subs.append(sub)
+        return sub
+
+    def _deliver(self, item: tuple[str, dict, str]) -> None:
+        """A received message, past its link: to its handler (:meth:`subscribe`) or the inbox."""
+        handler = self._direct.get(item[0])
+        if handler is None:
+            self.inbox.put(item)
+            return
+        if self.error is not None:
+            return
+        try:
+            handler(item[1], item[2])
+        except Exception as exc:  # the node stops; its main thread reports it
+            self.error = exc
+            traceback.print_exc(file=sys.stderr)
+            self.stop.set()
+
+    def unsubscribe(self, sub) -> None:
+        """Undeclare a subscriber of :meth:`subscribe` before :meth:`close` (its callbacks end)."""
+        sub.undeclare()
+        self._subs.remove(sub)
 
     def _on_tick(self, sample) -> None:
         msg = self._decode(sample, "leader_state")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import threading
 import time
 
 import numpy as np
@@ -70,70 +71,79 @@ def run_from_args(args: argparse.Namespace) -> int:
     # (clean unless a rule matches), driven here rather than in Node.subscribe
     link = node.links.manual(node.keys.leader_state)
     rows = nominal_rows(tr.bank.tan_integral)
-    newest: dict | None = None
-    node.subscribe(node.keys.leader_state, "leader_state", faults=False)
-    node.subscribe(node.keys.clock, "clock")
     state_key = node.keys.follower_state(node.name)
     trans_key = node.keys.follower_transition(node.name)
     ack_key = node.keys.ack(node.name)
+    st = {"newest": None, "updates": 0, "ticks": 0}
+    busy = threading.Lock()
+
+    def on_tick(msg: dict, _key: str) -> None:
+        """One leader tick, on the subscription's callback thread (no hop to the main thread)."""
+        with busy:
+            if node.stop.is_set():
+                return
+            e, k = msg["episode"], msg["tick"]
+            if k == 0:  # a new episode, or one flown again by a restarted leader (--resume)
+                batch.begin(e, msg["x"], msg["y"], msg["psi"])
+                st["newest"] = msg  # the start is known exactly
+            elif e != batch.episode:
+                return  # joined mid-episode: wait for the next episode's first tick
+            else:
+                with node.links.lock:
+                    now = float(k) if link.faults.unit == "ticks" else time.time() * 1000.0
+                    link.send(msg, now)
+                    for m in link.due(now):
+                        if m["episode"] == e and m["tick"] > st["newest"]["tick"]:
+                            st["newest"] = m
+                    for c, v in link.counters.items():
+                        node.counters[f"link_{c}"] = v
+            newest = st["newest"]
+            est, stale = believe(newest, k, args.staleness, rows, model.g, model.speed_mean)
+            node.counters["staleness_sum"] += stale
+            n_up = batch.step(k, est[0], est[1], est[2], int(est[3]), int(est[4]))
+            st["updates"] += n_up
+            st["ticks"] += 1
+            # the acknowledgement first: it is all the leader waits for, the samples follow
+            node.put(ack_key, "ack", node=node.name, episode=e, tick=k, followers=args.count,
+                     learning=int(np.count_nonzero(batch.ints[:, 1])))
+            for j, fid in enumerate(batch.ids):
+                z = batch.out_z[j]
+                if not math.isnan(z[0]):
+                    node.put(state_key, "follower_state", node=node.name, follower=int(fid), episode=e, tick=k,
+                             x=float(batch.xs[j, 0]), y=float(batch.xs[j, 1]), psi=_wrap(float(batch.xs[j, 2])),
+                             roll=int(batch.ints[j, 0]), z1=float(z[0]), z2=float(z[1]), z3=float(z[2]),
+                             cost=float(z[3]), learning=bool(batch.ints[j, 1]), leader_tick=int(newest["tick"]),
+                             staleness=int(stale))
+                r = batch.out_tr[j]
+                if not math.isnan(r[0]):
+                    node.put(trans_key, "transition", node=node.name, agent="follower", follower=int(fid),
+                             episode=e, tick=k, x=float(r[0]), y=float(r[1]), psi=_wrap(float(r[2])),
+                             roll=int(r[3]), action=int(r[4]), x2=float(r[5]), y2=float(r[6]),
+                             psi2=_wrap(float(r[7])), end_roll=float(r[8]))
+            node.counters["updates"] = st["updates"]
+            node.counters["ticks"] = st["ticks"]
+
     batch.warm_up()  # compile before the leader counts on this node's acks
+    ticks_sub = node.subscribe(node.keys.leader_state, "leader_state", faults=False, handler=on_tick)
+    node.subscribe(node.keys.clock, "clock")
     node.ready()
-    updates = ticks = 0
     last_status = time.time()
     while not node.stop.is_set():
         item = node.get(0.2)
-        if item is None:
-            continue
-        tag, msg, _ = item
-        if tag == "clock":
-            if msg["phase"] == "done":
-                break
-            continue
-        e, k = msg["episode"], msg["tick"]
-        if k == 0:  # a new episode, or one flown again by a restarted leader (--resume)
-            batch.begin(e, msg["x"], msg["y"], msg["psi"])
-            newest = msg  # the start is known exactly
-        elif e != batch.episode:
-            continue  # joined mid-episode: wait for the next episode's first tick
-        else:
-            with node.links.lock:
-                now = float(k) if link.faults.unit == "ticks" else time.time() * 1000.0
-                link.send(msg, now)
-                for m in link.due(now):
-                    if m["episode"] == e and m["tick"] > newest["tick"]:
-                        newest = m
-                for c, v in link.counters.items():
-                    node.counters[f"link_{c}"] = v
-        est, stale = believe(newest, k, args.staleness, rows, model.g, model.speed_mean)
-        node.counters["staleness_sum"] += stale
-        n_up = batch.step(k, est[0], est[1], est[2], int(est[3]), int(est[4]))
-        updates += n_up
-        ticks += 1
-        # the acknowledgement first: it is all the leader waits for, the samples follow
-        node.put(ack_key, "ack", node=node.name, episode=e, tick=k, followers=args.count,
-                 learning=int(batch.ints[:, 1].sum()))
-        for j, fid in enumerate(batch.ids):
-            z = batch.out_z[j]
-            if not math.isnan(z[0]):
-                node.put(state_key, "follower_state", node=node.name, follower=int(fid), episode=e, tick=k,
-                         x=float(batch.xs[j, 0]), y=float(batch.xs[j, 1]), psi=_wrap(float(batch.xs[j, 2])),
-                         roll=int(batch.ints[j, 0]), z1=float(z[0]), z2=float(z[1]), z3=float(z[2]),
-                         cost=float(z[3]), learning=bool(batch.ints[j, 1]), leader_tick=int(newest["tick"]),
-                         staleness=int(stale))
-            r = batch.out_tr[j]
-            if not math.isnan(r[0]):
-                node.put(trans_key, "transition", node=node.name, agent="follower", follower=int(fid), episode=e,
-                         tick=k, x=float(r[0]), y=float(r[1]), psi=_wrap(float(r[2])), roll=int(r[3]),
-                         action=int(r[4]), x2=float(r[5]), y2=float(r[6]), psi2=_wrap(float(r[7])),
-                         end_roll=float(r[8]))
-        node.counters["updates"] = updates
-        node.counters["ticks"] = ticks
         if time.time() - last_status > 1.0:
             node.status("running")
             last_status = time.time()
+        if item is not None and item[0] == "clock" and item[1]["phase"] == "done":
+            break
+    node.unsubscribe(ticks_sub)  # no tick starts after this ...
+    with busy:  # ... and the one in progress, if any, has ended: the table can go
+        node.stop.set()
+    updates, ticks = st["updates"], st["ticks"]
     table.close()
     node.close({"node": node.name, "role": "follower", "ticks": ticks, "updates": updates,
                 "rejected": sum(node.rejected.values()),
                 "mean_staleness": node.counters["staleness_sum"] / max(1, ticks),
                 "link": {**link.counters, "pending": link.pending}})
+    if node.error is not None:
+        raise SystemExit(f"[{node.name}] stopped by an error while flying a tick: {node.error!r}")
     return 0

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -202,8 +203,22 @@ def run_from_args(args: argparse.Namespace) -> int:
     followers = node.watch_alive("follower")
     others = {r: node.watch_alive(r) for r in filter(None, args.wait_nodes.split(","))}
     acks: dict[tuple[int, int], set[str]] = {}
+    acks_lock = threading.Lock()
+    awaited: dict = {"tick": None, "nodes": set()}  # the tick the main thread waits for, and from whom
+
+    def on_ack(m: dict, _key: str) -> None:
+        """Book an ack on the thread that receives it; wake the main thread only once the awaited
+        tick is complete (one wake per tick rather than one per follower node)."""
+        key = (m["episode"], m["tick"])
+        with acks_lock:
+            got = acks.setdefault(key, set())
+            got.add(m["node"])
+            done = key == awaited["tick"] and awaited["nodes"] <= got
+        if done:
+            node.inbox.put(("tick_acked", {"episode": key[0], "tick": key[1]}, ""))
+
     gammas: set[int] = set()
-    node.subscribe(node.keys.acks, "ack")
+    node.subscribe(node.keys.acks, "ack", handler=on_ack)
     evaluators = node.watch_alive("evaluator") if args.eval_barrier else set()
     if args.eval_barrier:
         node.subscribe(node.keys.gamma, "gamma")
@@ -219,9 +234,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         if not item:
             return
         tag, m = item[0], item[1]
-        if tag == "ack":
-            acks.setdefault((m["episode"], m["tick"]), set()).add(m["node"])
-        elif tag == "gamma":
+        if tag == "gamma":
             gammas.add(m["episode"])
         elif tag == "status" and m["role"] == "planner":
             planned["episode"] = max(planned["episode"], int(m["counters"].get("planned_episode", -1)))
@@ -258,8 +271,9 @@ def run_from_args(args: argparse.Namespace) -> int:
         lead = tr._fly_leader(LEADER, use_model=False)  # the same flight as the in-process trainer's
         if table is not None:
             table.episode = e
-        for key in [key for key in acks if key[0] < e]:  # late acks of past episodes
-            del acks[key]
+        with acks_lock:
+            for key in [key for key in acks if key[0] < e]:  # late acks of past episodes
+                del acks[key]
         eval_expected = set(evaluators)
         node.put(node.keys.clock, "clock", episode=e, tick=0, phase="start", episodes=args.episodes,
                  steps=args.steps, followers=len(followers))
@@ -293,9 +307,11 @@ def run_from_args(args: argparse.Namespace) -> int:
                 continue
             deadline = t_tick + args.deadline
             while not node.stop.is_set():
-                got = acks.get((e, k), set())
                 waiting = expected & followers  # a follower that died meanwhile is no longer awaited
-                if waiting and waiting <= got:
+                with acks_lock:
+                    awaited["tick"], awaited["nodes"] = (e, k), waiting
+                    complete = bool(waiting) and waiting <= acks.get((e, k), set())
+                if complete:
                     break
                 if not waiting and (followers or args.wait_followers == 0):
                     break  # nobody who can answer this tick: a joiner starts at the next episode
@@ -304,7 +320,9 @@ def run_from_args(args: argparse.Namespace) -> int:
                     timeouts += 1
                     break
                 handle(node.get(min(left, 0.05)))
-            acks.pop((e, k), None)
+            with acks_lock:
+                acks.pop((e, k), None)
+                awaited["tick"] = None
             if args.max_rate > 0:
                 t_next = t_tick + 1.0 / args.max_rate
                 while not node.stop.is_set() and time.perf_counter() < t_next:

@@ -1,0 +1,71 @@
+"""nodes.common.Node: messages given to a handler on the receiving thread instead of the inbox."""
+
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+
+from nodes.common import Node
+from shared.messages import pack
+
+RUN = "nodetest"
+
+
+def _node(name: str) -> Node:
+    args = argparse.Namespace(run=RUN, node=name, zenoh_mode=None, zenoh_listen="tcp/127.0.0.1:0",
+                              zenoh_connect=None, zenoh_config=None, faults=None, wire=None)
+    return Node(args, "leader")
+
+
+def _wait(pred, timeout: float = 5.0) -> bool:
+    t_end = time.time() + timeout
+    while time.time() < t_end:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return pred()
+
+
+def test_a_handler_gets_the_messages_on_another_thread_through_the_link_and_not_the_inbox():
+    node = _node("n1")
+    try:
+        got = []
+        node.subscribe(node.keys.acks, "ack", handler=lambda m, k: got.append((m["tick"], k, threading.get_ident())))
+        node.subscribe(node.keys.clock, "clock")
+        pub = node.session.declare_publisher(node.keys.ack("f0"))
+        time.sleep(0.2)
+        for t in range(5):
+            pub.put(pack("ack", RUN, node="f0", episode=0, tick=t, followers=1, learning=1))
+        assert _wait(lambda: len(got) == 5), got
+        assert [t for t, _, _ in got] == list(range(5))  # in order
+        assert all(k == node.keys.ack("f0") for _, k, _ in got)
+        assert threading.get_ident() not in {th for _, _, th in got}
+        assert node.inbox.empty()
+        row = next(r for r in node.links.snapshot() if r["key"] == node.keys.ack("f0"))
+        assert row["offered"] == row["delivered"] == 5  # through the (clean) link, counted
+        assert node.error is None and not node.stop.is_set()
+    finally:
+        node.close()
+
+
+def test_an_exception_in_a_handler_stops_the_node_and_is_kept():
+    node = _node("n2")
+    try:
+        calls = []
+
+        def bad(m, k):
+            calls.append(m["tick"])
+            raise RuntimeError("boom")
+
+        node.subscribe(node.keys.acks, "ack", handler=bad)
+        pub = node.session.declare_publisher(node.keys.ack("f0"))
+        time.sleep(0.2)
+        pub.put(pack("ack", RUN, node="f0", episode=0, tick=0, followers=1, learning=1))
+        assert _wait(node.stop.is_set)
+        assert isinstance(node.error, RuntimeError) and str(node.error) == "boom"
+        pub.put(pack("ack", RUN, node="f0", episode=0, tick=1, followers=1, learning=1))
+        time.sleep(0.3)
+        assert calls == [0]  # a stopped node's handler is not called again
+    finally:
+        node.close()
