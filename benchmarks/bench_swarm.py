@@ -86,8 +86,9 @@ def fan_floor(n_echo: int = 5, rounds: int = 3000) -> dict[str, float]:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from fan_variants import measure
 
-    return {"echo_processes": n_echo, "rounds": rounds, "complete": rounds,
-            "rounds_per_s": measure("none", n_echo, rounds)}
+    rate, cpu = measure("none", n_echo, rounds)
+    return {"echo_processes": n_echo, "rounds": rounds, "complete": rounds, "rounds_per_s": rate,
+            "cpu_s_per_round": {**cpu, "all": cpu["pinger"] + n_echo * cpu["echo_mean"]}}
 
 
 def rss_sampler(run: str, stop: threading.Event, peak: dict) -> None:
@@ -141,8 +142,10 @@ def main() -> None:
 
     fan = fan_floor(5)
     res["fan_out_floor"] = fan
+    fc = fan["cpu_s_per_round"]
     print(f"fan-out floor, ping -> 5 echo processes -> 5 pongs: {fan['rounds_per_s']:.0f} rounds/s "
-          f"({fan['complete']}/{fan['rounds']} complete)")
+          f"({fan['complete']}/{fan['rounds']} complete); CPU per round: pinger {fc['pinger'] * 1e6:.0f} µs, "
+          f"each echo {fc['echo_mean'] * 1e6:.0f} µs, all {fc['all'] * 1e3:.2f} ms")
 
     s, _ = swarm(["--episodes", str(a.episodes), "--followers", "5", "--planner-agents", "0", "--no-recorder",
                   "--no-evaluator"], f"bl{os.getpid()}", out)
@@ -150,9 +153,16 @@ def main() -> None:
     res["lockstep"] = {"ticks_per_s": lead["ticks_per_s"], "ticks": lead["ticks"], "timeouts": lead["tick_timeouts"],
                        "ratio_to_rtt_floor": lead["ticks_per_s"] / rtt["floor_ticks_per_s"],
                        "ratio_to_fan_out_floor": lead["ticks_per_s"] / fan["rounds_per_s"]}
+    fol = [v for k, v in s["node_summaries"].items() if k.startswith("follower")]
+    cpu = {"leader": lead["cpu_seconds"] / lead["ticks"],
+           "follower_mean": sum(f["cpu_seconds"] / max(1, f["ticks"]) for f in fol) / len(fol)}
+    cpu["all"] = cpu["leader"] + len(fol) * cpu["follower_mean"]
+    res["lockstep"]["cpu_s_per_tick"] = cpu
     print(f"lockstep, 5 follower processes: {lead['ticks_per_s']:.0f} ticks/s over {lead['ticks']} ticks "
           f"({res['lockstep']['ratio_to_rtt_floor']:.2f} of the round-trip floor, "
           f"{res['lockstep']['ratio_to_fan_out_floor']:.2f} of the fan-out floor); target >= 1000")
+    print(f"  CPU per tick: leader {cpu['leader'] * 1e6:.0f} µs, each follower {cpu['follower_mean'] * 1e6:.0f} µs, "
+          f"all {cpu['all'] * 1e3:.2f} ms (at 1000 ticks/s two cores allow at most 2 ms)")
 
     # planner throughput, like for like: the same episodes, settings and seed in process and in
     # the swarm with --plan-barrier (planning while on-line flight waits, as Algorithm 2 does)

@@ -7,14 +7,16 @@ Variants (each echo, per round):
           encode and publish an `ack`, a `follower_state` and a `transition` (what a follower
           node does per tick), the leader decoding the acks;
   json1   the same with the ack only;
-  binary2 a struct-packed ping, the 15-µs kernel, a struct-packed ack and one struct-packed
-          message holding the state and the transition (a schema this project does not have);
+  binary3 a struct-packed ping, the 15-µs kernel, then a struct-packed ack, state and
+          transition (the three messages a follower node sends per tick, in about the sizes
+          of their binary layouts in shared.messages, without its validation);
+  binary2 the same with the state and the transition in one message;
   binary1 the same with the ack only.
 
     python benchmarks/fan_variants.py [--rounds 3000] [--echoes 5]
 
-Ends with one JSON line. The emulator's follower nodes correspond to json3 plus a hop from
-the callback to the node's main thread.
+Ends with one JSON line. The emulator's follower nodes correspond to binary3 with validation
+(before the binary layout, to json3 plus a hop from the callback to the node's main thread).
 """
 
 from __future__ import annotations
@@ -132,9 +134,12 @@ def measure(variant: str, n_echo: int, rounds: int) -> float:
         pass
     for _ in range(200):
         one(1.0)
+    c0, s0 = [_cpu_seconds(k.pid) for k in kids], time.process_time()
     t0 = time.perf_counter()
     complete = sum(one(1.0) for _ in range(rounds))
     dt = time.perf_counter() - t0
+    cpu = {"pinger": (time.process_time() - s0) / rounds,
+           "echo_mean": sum(_cpu_seconds(k.pid) - c for k, c in zip(kids, c0)) / len(kids) / rounds}
     for k in kids:
         k.stdin.close()
         k.wait(10)
@@ -142,7 +147,14 @@ def measure(variant: str, n_echo: int, rounds: int) -> float:
     s.close()
     if complete < rounds:
         raise SystemExit(f"{variant}: only {complete} of {rounds} rounds heard all {n_echo} echoes")
-    return rounds / dt
+    return rounds / dt, cpu
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far [s] (/proc/PID/stat), all its threads."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def main() -> None:
@@ -150,11 +162,14 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3000)
     ap.add_argument("--echoes", type=int, default=5)
     a = ap.parse_args()
-    res = {}
+    res, cpus = {}, {}
     for v in ("none", "json3", "json1", "binary3", "binary2", "binary1"):
-        res[v] = measure(v, a.echoes, a.rounds)
-        print(f"{v:8s} {res[v]:7.0f} rounds/s  ({res[v] / res['none']:.2f} of the bare fan-out)", flush=True)
-    print(json.dumps({"echoes": a.echoes, "rounds": a.rounds, "rounds_per_s": res}))
+        res[v], cpus[v] = measure(v, a.echoes, a.rounds)
+        c = cpus[v]
+        print(f"{v:8s} {res[v]:7.0f} rounds/s  ({res[v] / res['none']:.2f} of the bare fan-out); CPU per round: "
+              f"pinger {c['pinger'] * 1e6:4.0f} µs, each echo {c['echo_mean'] * 1e6:4.0f} µs, all "
+              f"{(c['pinger'] + a.echoes * c['echo_mean']) * 1e3:.2f} ms", flush=True)
+    print(json.dumps({"echoes": a.echoes, "rounds": a.rounds, "rounds_per_s": res, "cpu_s_per_round": cpus}))
 
 
 if __name__ == "__main__":

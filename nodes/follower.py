@@ -74,7 +74,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     state_key = node.keys.follower_state(node.name)
     trans_key = node.keys.follower_transition(node.name)
     ack_key = node.keys.ack(node.name)
-    st = {"newest": None, "updates": 0, "ticks": 0}
+    st = {"newest": None, "updates": 0, "ticks": 0, "cpu0": None}
     busy = threading.Lock()
 
     def on_tick(msg: dict, _key: str) -> None:
@@ -83,6 +83,8 @@ def run_from_args(args: argparse.Namespace) -> int:
             if node.stop.is_set():
                 return
             e, k = msg["episode"], msg["tick"]
+            if st["cpu0"] is None:
+                st["cpu0"] = time.process_time()
             if k == 0:  # a new episode, or one flown again by a restarted leader (--resume)
                 batch.begin(e, msg["x"], msg["y"], msg["psi"])
                 st["newest"] = msg  # the start is known exactly
@@ -140,7 +142,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         node.stop.set()
     updates, ticks = st["updates"], st["ticks"]
     table.close()
-    node.close({"node": node.name, "role": "follower", "ticks": ticks, "updates": updates,
+    cpu = time.process_time() - st["cpu0"] if st["cpu0"] is not None else 0.0
+    node.close({"node": node.name, "role": "follower", "ticks": ticks, "updates": updates, "cpu_seconds": cpu,
                 "rejected": sum(node.rejected.values()),
                 "mean_staleness": node.counters["staleness_sum"] / max(1, ticks),
                 "link": {**link.counters, "pending": link.pending}})

@@ -254,7 +254,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     ticks = timeouts = 0
     lockstep = args.clock == "lockstep"
     plan_expected: set[str] = set()
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     for e in range(first, args.episodes):
         if node.stop.is_set():
             break
@@ -346,7 +346,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         while (plan_expected & planners) and planned["episode"] < args.episodes - 1 \
                 and time.perf_counter() < t_wait and not node.stop.is_set():
             handle(node.get(0.05))
-    elapsed = time.perf_counter() - t0
+    elapsed, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     stopped = node.stop.is_set()
     node.put(node.keys.clock, "clock", episode=args.episodes, tick=0, phase="done", episodes=args.episodes,
              steps=args.steps, followers=len(followers))
@@ -359,6 +359,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             table.unlink()
     node.close({"node": node.name, "role": "leader", "episodes": int(node.counters["episodes"]), "ticks": ticks,
                 "tick_timeouts": timeouts, "seconds": elapsed, "ticks_per_s": ticks / elapsed if elapsed else 0.0,
+                "cpu_seconds": cpu,
                 "first_episode": first, "table": how, "stopped": stopped,
                 "checkpoints": int(node.counters["checkpoints"])})
     return 0

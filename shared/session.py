@@ -11,6 +11,13 @@ well (flags or variables: ``swarm up`` gives each node its own) are set over it.
 
 Nodes are started as fresh processes (``subprocess``/spawn), never forked: a Zenoh
 session does not survive fork.
+
+Zenoh's own threads: unless ``ZENOH_RUNTIME`` is set in the environment, importing this
+module sets it to :data:`ZENOH_RUNTIME` before any session opens, which hands Zenoh's
+receive, transmit, accept and network runtimes over to one application worker thread. A
+swarm's nodes share two cores, and one thread per process instead of five spares the thread
+wake-ups of every message: 10 % more lockstep ticks per second and 10 % less CPU per tick in
+the leader (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -21,7 +28,12 @@ import socket
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import zenoh
+ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app), " \
+                "app: (worker_threads: 1))"
+"""The default of the ``ZENOH_RUNTIME`` environment variable (Zenoh's runtime configuration, RON)."""
+os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)  # read by Zenoh when its first session opens
+
+import zenoh  # noqa: E402
 
 MODES = ("peer", "client", "router")
 

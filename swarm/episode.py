@@ -204,7 +204,7 @@ _P, _ROW, _LO, _HI, _PROW, _PA, _PLO, _PHI, _I, _PEND, _NTR = range(11)  # int
 _NONE, _LEARN, _LEARN_LAST = 0, 1, 2                          # pending update of the previous step
 
 
-@nb.njit(cache=True, parallel=True, error_model="numpy")
+@nb.njit(cache=True, parallel=True, nogil=True, error_model="numpy")
 def follower_episodes(qt, f0, f1, key_u, key_n, steps, leader, use_model, disp, t_end, end_roll, s0, inv_ds,
                       eta0, g, s_mean, s_sd, eta_mean, eta_sd, n_bank, sub, counts, kind, b1, b2, beta, gamma, lam,
                       epsilon, mode, alpha_static, rho, power, floor, trace_len, exit_update, start_lo, start_hi,
@@ -218,6 +218,10 @@ def follower_episodes(qt, f0, f1, key_u, key_n, steps, leader, use_model, disp, 
     prefetches the table row of z_k (and, on the true model, the transition-table entries of
     its next step), so the group's random table reads overlap instead of following each other.
     ``width`` 1 is one follower after the other, the order of the first version of this kernel.
+
+    It runs without the GIL (``nogil``; numba's parallel launch releases it too, a serial
+    build would not): while a pass plans, the other threads of its process (a planner node's
+    Zenoh callbacks and links) keep running (tested).
 
     ``record`` (n_rec, steps, 9) receives (x, y, ψ, p, a, x', y', ψ', φ') of the first n_rec
     followers for model learning (NaN where a follower no longer flies). Followers start uniformly

@@ -695,3 +695,38 @@ def test_the_planner_warm_up_touches_neither_table_nor_models():
     assert np.shares_memory(tr.flat, tr.q)
     tr.run_episode()
     assert not np.array_equal(tr.q, q0)  # the kernels still write into tr.q
+
+
+def test_planning_releases_the_gil_so_the_planner_nodes_other_threads_keep_running():
+    """follower_episodes runs without the GIL: a Python thread (in a planner node: its Zenoh
+    callbacks and links) keeps running while a pass plans, not only between its chunks."""
+    import threading
+    import time
+
+    from swarm.trainer import EpisodeReport
+
+    tr = Trainer(M1, LearnerConfig(algorithm="dyna", followers=5, planner_agents=4 * 65_536, planner_budget=60.0,
+                                   episodes=3))
+    tr.run_episode()  # compiled, and models with something in them
+    beats: list[float] = []
+    stop = threading.Event()
+
+    def beat() -> None:
+        while not stop.is_set():
+            beats.append(time.perf_counter())
+            time.sleep(0.0005)
+
+    th = threading.Thread(target=beat)
+    th.start()
+    time.sleep(0.05)
+    rep = EpisodeReport(tr.episode, 0, 0.0)
+    t0 = time.perf_counter()
+    tr._plan(rep)
+    t1 = time.perf_counter()
+    stop.set()
+    th.join()
+    chunks = -(-tr.cfg.planner_agents // tr.cfg.planner_chunk)
+    inside = [t for t in beats if t0 < t < t1]
+    assert rep.planner_followers == tr.cfg.planner_agents and t1 - t0 > 0.05
+    # holding the GIL, the thread would get a turn only between chunks (a few beats each)
+    assert len(inside) >= 10 * chunks, (len(inside), chunks, t1 - t0)

@@ -374,9 +374,10 @@ def test_followers_end_when_every_clock_message_is_lost_and_delays_are_delivered
     lt = by[("planner", "leader/transition")]
     assert lt["offered"] == EPISODES * STEPS and lt["delayed"] == lt["offered"] and lt["balanced"]
     # only the last episode's can stay in flight: no tick comes after them. Usually about two, but
-    # the planner sees the ticks on another key, which Zenoh delivers on another thread; while it
-    # plans (its kernel holds the GIL) both queue up, and if that episode's ticks are taken in
-    # before its transitions, all of them wait for ticks that never come (seen once in CI)
+    # the planner sees the ticks on another key, which Zenoh delivers on another thread, in no
+    # fixed order with the transitions (the more so while the planner's kernel takes both
+    # cores); if that episode's ticks are taken in before its transitions, all of them wait for
+    # ticks that never come (seen once in CI)
     assert lt["pending"] <= STEPS and lt["delivered"] == lt["offered"] - lt["pending"] > 0
     for i in range(2):
         ft = by[("planner", f"follower/follower-{i}/transition")]
