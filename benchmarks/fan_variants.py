@@ -139,7 +139,7 @@ def measure(variant: str, n_echo: int, rounds: int) -> float:
     complete = sum(one(1.0) for _ in range(rounds))
     dt = time.perf_counter() - t0
     cpu = {"pinger": (time.process_time() - s0) / rounds,
-           "echo_mean": sum(_cpu_seconds(k.pid) - c for k, c in zip(kids, c0)) / len(kids) / rounds}
+           "echo_mean": sum(_cpu_seconds(k.pid) - c for k, c in zip(kids, c0, strict=True)) / len(kids) / rounds}
     for k in kids:
         k.stdin.close()
         k.wait(10)

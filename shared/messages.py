@@ -418,7 +418,7 @@ def _unpack(data: bytes, schema: str, run: str | None) -> dict[str, Any]:
     if len(data) - at != st.size:
         raise MessageError(f"binary {name}: {len(data) - at} bytes of fields, expected {st.size}")
     values = st.unpack_from(data, at)
-    fields = dict(zip(_NAMES[name], values))
+    fields = dict(zip(_NAMES[name], values, strict=True))
     if name == "transition":
         if values[0] > 1:
             raise MessageError(f"binary transition: agent code {values[0]} is not 0 (leader) or 1 (follower)")

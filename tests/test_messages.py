@@ -11,8 +11,18 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from shared.keys import Keys, node_of, schema_of
-from shared.messages import (BINARY_CODES, BINARY_LAYOUTS, MAX_BYTES, SCHEMAS, VERSION, MessageError, decode, encode,
-                             encode_wire, pack)
+from shared.messages import (
+    BINARY_CODES,
+    BINARY_LAYOUTS,
+    MAX_BYTES,
+    SCHEMAS,
+    VERSION,
+    MessageError,
+    decode,
+    encode,
+    encode_wire,
+    pack,
+)
 
 RUN = "r1"
 VALID = {
@@ -192,7 +202,7 @@ def _doc_decode(data: bytes) -> dict:
         out["node"] = data[at + 1:at + 1 + data[at]].decode("ascii")
         at += 1 + data[at]
     assert len(data) - at == struct.calcsize(fmt)
-    out.update(zip(names, struct.unpack(fmt, data[at:])))
+    out.update(zip(names, struct.unpack(fmt, data[at:]), strict=True))
     if schema == "transition":
         out["agent"] = ("leader", "follower")[out["agent"]]
     if schema == "follower_state":
