@@ -398,7 +398,11 @@ def main(argv: list[str] | None = None) -> int:
         problems.append(f"exit codes at the end: {codes}")
     if left_shm:
         problems.append(f"left in /dev/shm: {left_shm}")
-    left = subprocess.run(["pgrep", "-af", f"--run {run}"], capture_output=True, text=True).stdout
+    # "--": the pattern starts with a dash, which pgrep would otherwise take for an option
+    pg = subprocess.run(["pgrep", "-af", "--", f"--run {run} "], capture_output=True, text=True)
+    if pg.returncode not in (0, 1):
+        problems.append(f"pgrep failed: {pg.stderr.strip()}")
+    left = pg.stdout
     if [ln for ln in left.splitlines() if "pgrep" not in ln]:
         problems.append(f"processes left: {left}")
     res = analyse(a, run, out, tap_out, rec_out, ck, sw, kills, problems)

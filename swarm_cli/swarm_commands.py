@@ -81,10 +81,13 @@ def node(role, node_args):
               help="Encoding of the tick's messages (leader_state, follower_state, transition, ack) between nodes: "
                    "the documented binary layout (default) or JSON (shared/messages.py); env FLOCK_WIRE. The "
                    "recording is JSON either way.")
+@click.option("--restart", type=click.IntRange(0), default=0, show_default=True,
+              help="Restart a node that crashes (exits with an error) up to N times while the run lasts: the leader "
+                   "with --resume, the recorder with --new-file, the others unchanged (docs/emulator.md).")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary (with every node's pid) as the last line.")
 def up(episodes, followers, count, model_name, seed, alpha, planner_agents, planner_budget, planner_mode, plan_barrier,
        clock, speed, stride, baseline, run_id, out_dir, no_recorder, no_evaluator, deadline, faults, zenoh_config,
-       staleness, wire, as_json):
+       staleness, wire, restart, as_json):
     """Launch a whole swarm on this machine: leader, followers, planner, evaluator, recorder.
 
     Every node is its own process, talking over Zenoh (peers on loopback, no router, no
@@ -130,7 +133,8 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
                    planner_budget=planner_budget, planner_mode=planner_mode, plan_barrier=plan_barrier, clock=clock,
                    speed=speed, stride=stride,
                    baseline=baseline, out=out_dir, recorder=not no_recorder, evaluator=not no_evaluator, faults=faults,
-                   staleness=staleness, deadline=deadline, zenoh_config=zenoh_config, wire=wire)
+                   staleness=staleness, deadline=deadline, zenoh_config=zenoh_config, wire=wire,
+                   restart=restart)
     summary = launch(cfg, progress)
     curve = summary.get("curve") or []
     if curve:

@@ -51,6 +51,8 @@ class UpConfig:
     recorder: bool = True
     evaluator: bool = True
     extra: dict[str, list[str]] = field(default_factory=dict)
+    restart: int = 0
+    """Restart a node that exits with an error (a crash) up to this many times while the run lasts."""
 
 
 @dataclass
@@ -59,6 +61,31 @@ class Proc:
     name: str
     popen: subprocess.Popen
     log: Path
+    cmd: list[str] = field(default_factory=list)
+    restarts: int = 0
+
+
+RESTART_ARGS = {"leader": ["--resume"], "recorder": ["--new-file"]}
+"""What a restarted node adds to its command line: the leader resumes the run in progress at the
+table's episode counter, the recorder writes the next free file beside its predecessor's."""
+
+
+def _spawn(cmd: list[str], log: Path, env: dict[str, str], append: bool = False) -> subprocess.Popen:
+    with open(log, "a" if append else "w") as fh:  # the child keeps its own copy of the descriptor
+        return subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+
+
+def _restart(p: Proc, env: dict[str, str], say) -> None:
+    """Start a crashed node again, with its command line and :data:`RESTART_ARGS` (docs/emulator.md,
+    "Crashes and restarts"); its log goes on in the same file."""
+    code = p.popen.returncode
+    p.restarts += 1
+    extra = [a for a in RESTART_ARGS.get(p.role, []) if a not in p.cmd]
+    p.cmd = [*p.cmd, *extra]
+    with open(p.log, "a") as fh:
+        fh.write(f"\n--- swarm up: exit code {code}; restart {p.restarts} ---\n")
+    p.popen = _spawn(p.cmd, p.log, env, append=True)
+    say(f"  {p.name} exited with code {code}: restarted ({p.restarts}), pid {p.popen.pid}")
 
 
 def _node_cmd(role: str, args: list[str]) -> list[str]:
@@ -132,14 +159,12 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
         # the leader listens; start it first so the others have an endpoint to connect to
         for role, name, args in [("leader", "leader", leader_args), *specs]:
             log = out / f"{name}.log"
-            fh = open(log, "w")  # noqa: SIM115 - kept open for the child's lifetime
-            p = subprocess.Popen(_node_cmd(role, args + cfg.extra.get(role, [])), stdout=fh, stderr=subprocess.STDOUT,
-                                 env=env, start_new_session=True)
-            procs.append(Proc(role, name, p, log))
+            cmd = _node_cmd(role, args + cfg.extra.get(role, []))
+            procs.append(Proc(role, name, _spawn(cmd, log, env), log, cmd))
             if role == "leader":
                 time.sleep(0.5)
         say(f"swarm {run}: {len(procs)} processes; leader on {endpoint}; table {table_name}; logs in {out}")
-        _watch(run, endpoint, procs, cfg, say)
+        _watch(run, endpoint, procs, cfg, say, env)
     except KeyboardInterrupt:
         stopped_by_user = True
         say("interrupted: stopping every node")
@@ -147,6 +172,7 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
         _stop_all(procs, grace=5.0 if not stopped_by_user else 2.0)
         summary["pids"] = {p.name: p.popen.pid for p in procs}
         summary["exit_codes"] = {p.name: p.popen.returncode for p in procs}
+        summary["restarts"] = {p.name: p.restarts for p in procs}
         summary["node_summaries"] = {p.name: _last_json(p.log) for p in procs}
         summary["final_table"] = str(_save_final(table, out, run, cfg))
         table.close()
@@ -162,8 +188,9 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
     return summary
 
 
-def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say) -> None:
-    """Print a live summary until the leader exits, then let the others finish."""
+def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say, env: dict[str, str]) -> None:
+    """Print a live summary until the leader ends the run, then let the others finish. While the
+    run lasts, a node that exits with an error is restarted, up to ``cfg.restart`` times."""
     import zenoh
 
     from shared.keys import Keys
@@ -192,7 +219,12 @@ def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say) -> No
     with zenoh.open(build_config(spec)) as session:
         subs = [session.declare_subscriber(keys.gamma, on_gamma), session.declare_subscriber(keys.clock, on_clock)]
         last_gamma = None
-        while leader.popen.poll() is None:
+        warned: set[str] = set()
+        while True:
+            if leader.popen.poll() is not None:
+                if leader.popen.returncode == 0 or leader.restarts >= cfg.restart:
+                    break  # the run has ended (or its leader cannot be restarted)
+                _restart(leader, env, say)
             time.sleep(0.2)
             while events:
                 kind, m = events.pop(0)
@@ -202,9 +234,14 @@ def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say) -> No
                 elif m["phase"] == "end" and (m["episode"] + 1) % max(1, cfg.episodes // 10) == 0:
                     g = f"  (last Γ_Ave {last_gamma['gamma_ave']:.3f})" if last_gamma else ""
                     say(f"  episode {m['episode'] + 1}/{cfg.episodes} done, {m['followers']} followers alive{g}")
-            dead = [p.name for p in procs if p.popen.poll() not in (None, 0)]
-            if dead:
-                say(f"  warning: {', '.join(dead)} exited early; see their logs")
+            for p in procs:
+                if p is leader or p.popen.poll() in (None, 0):
+                    continue
+                if p.restarts < cfg.restart:
+                    _restart(p, env, say)
+                elif p.name not in warned:
+                    warned.add(p.name)
+                    say(f"  warning: {p.name} exited early (code {p.popen.returncode}); see {p.log}")
         # after the leader: the evaluator's last evaluation and the recorder's footer; the other
         # nodes end on the clock's 'done' (or, when faults may have lost it, once the leader is
         # gone), and are given a little while to do so before they are stopped

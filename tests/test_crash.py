@@ -28,6 +28,7 @@ from uuid import uuid4
 
 import numpy as np
 import pytest
+from helpers import pid_of, procs_of
 
 from evaluation.analyze import analyze
 from shared.messages import decode
@@ -368,8 +369,7 @@ def test_a_swarm_survives_the_crash_of_each_node_in_turn(tmp_path):
     assert codes == dict.fromkeys(procs, 0), {n: logs[f"{n}.1"].read_text()[-1500:] for n, c in codes.items()
                                               if c != 0 and f"{n}.1" in logs}
     # nothing left behind: no process of the run, no shared memory
-    left = subprocess.run(["pgrep", "-af", f"--run {run}"], capture_output=True, text=True).stdout
-    assert [line for line in left.splitlines() if "pgrep" not in line] == []
+    assert procs_of(run) == []
     assert not left_in_shm and not [n for n in os.listdir(SHM_DIR) if run in n]
 
     # the run completed all its episodes; the resumed leader started at the header's counter
@@ -444,3 +444,42 @@ def _messages(path: Path, topic: str) -> list[tuple[int, dict]]:
 
     td = read_recording(path).topics.get(topic)
     return td.messages if td is not None else []
+
+
+def test_swarm_up_restarts_crashed_nodes_and_the_run_completes(tmp_path):
+    """`swarm up --restart 1`: a follower, the leader and the recorder killed in the middle of the
+    run are started again (the leader with --resume, the recorder with --new-file), the run
+    ends with every episode flown, and nothing is left behind."""
+    run, episodes = f"sup{os.getpid()}", 12
+    cmd = [sys.executable, "-m", "swarm_cli.main", "up", "--episodes", str(episodes), "--followers", "2",
+           "--planner-agents", "2000", "--clock", "realtime", "--speed", "40", "--restart", "1", "--run", run,
+           "--out", str(tmp_path), "--json"]
+    up = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(up.stderr), daemon=True)
+    reader.start()
+    try:
+        _wait(lambda: any(f"episode 3/{episodes} done" in ln for ln in lines), 120, "episode 3 to end")
+        for node in ("follower-1", "recorder"):
+            os.kill(pid_of(run, node), signal.SIGKILL)
+        _wait(lambda: sum("restarted (1)" in ln for ln in lines) == 2, 30, "two restarts")
+        os.kill(pid_of(run, "leader"), signal.SIGKILL)
+        out, _ = up.communicate(timeout=180)
+    finally:
+        if up.poll() is None:
+            up.kill()
+    reader.join(10)
+    assert up.returncode == 0, "".join(lines)[-3000:]
+    s = json.loads(out.strip().splitlines()[-1])
+    assert s["restarts"] == {"leader": 1, "recorder": 1, "evaluator": 0, "planner": 0, "follower-0": 0,
+                             "follower-1": 1}
+    assert all(code == 0 for code in s["exit_codes"].values()), s["exit_codes"]
+    lead = s["leader"]  # the restarted leader's summary
+    assert lead["table"] == "resumed" and 3 <= lead["first_episode"] < episodes and lead["episodes"] == episodes
+    assert {p["episode"] for p in s["curve"]} == set(range(episodes + 1))
+    f1 = s["node_summaries"]["follower-1"]  # the restarted follower joined and flew
+    assert 0 < f1["ticks"] < episodes * 31
+    logs = (tmp_path / run / "leader.log").read_text()
+    assert "restart 1" in logs and "resuming run" in logs
+    assert (tmp_path / run / f"{run}.mcap").is_file() and (tmp_path / run / f"{run}.1.mcap").is_file()
+    assert not list_segments(f"flocking-{run}") and not procs_of(run)

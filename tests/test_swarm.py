@@ -10,15 +10,11 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers import procs_of
 
 from evaluation.analyze import analyze
 
 EPISODES, STEPS, FOLLOWERS, COUNT = 6, 30, 3, 100
-
-
-def _procs_of(run: str) -> list[str]:
-    out = subprocess.run(["pgrep", "-af", f"--run {run}"], capture_output=True, text=True).stdout
-    return [line for line in out.splitlines() if "pgrep" not in line]
 
 
 @pytest.fixture(scope="module")
@@ -88,6 +84,6 @@ def test_shutdown_is_clean(swarm_run):
     assert all(code == 0 for code in summary["exit_codes"].values()), summary["exit_codes"]
     assert set(summary["pids"]) == {"leader", "recorder", "evaluator", "planner",
                                     *(f"follower-{i}" for i in range(FOLLOWERS))}
-    assert _procs_of(run) == []
+    assert procs_of(run) == []
     assert not Path(f"/dev/shm/flocking-{run}").exists()
     assert not [p for p in os.listdir("/dev/shm") if run in p]

@@ -10,6 +10,8 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+from helpers import procs_of
+
 from shared.session import free_port
 
 
@@ -112,8 +114,7 @@ def test_ctrl_c_stops_every_node_and_removes_the_segment(tmp_path):
     assert p.returncode == 130, err[-2000:]
     s = _last_json(out)
     assert s["interrupted"] and s["leader"]["episodes"] < 500
-    left = subprocess.run(["pgrep", "-af", f"--run {run}"], capture_output=True, text=True).stdout
-    assert [line for line in left.splitlines() if "pgrep" not in line] == []
+    assert procs_of(run) == []
     assert not Path(f"/dev/shm/flocking-{run}").exists()
 
 
