@@ -18,6 +18,9 @@ import pytest
     (["train", "--alpha-params", "120,0.5,0.005", "--episodes", "1"], "power >= 1"),
     (["train", "--alpha-params", "inf,3,0.005", "--episodes", "1"], "rho > 0"),
     (["train", "--alpha", "0.1", "--alpha-params", "60,3,0.005", "--episodes", "1"], "only to the variable α"),
+    (["up", "--wire", "pickle"], "'pickle' is not one of 'binary', 'json'"),
+    (["up", "--restart", "-1"], "-1 is not in the range x>=0"),
+    (["node", "follower", "--run", "r1", "--table", "t", "--wire", "pickle"], "invalid choice: 'pickle'"),
 ])
 def test_bad_values_get_a_clear_error(args, words):
     r = subprocess.run([sys.executable, "-m", "swarm_cli.main", *args], capture_output=True, text=True, timeout=120)
@@ -35,3 +38,12 @@ def test_train_keeps_the_variable_alpha_parameters_it_was_given(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     _, meta = load_q(out)
     assert (meta["learner"]["rho"], meta["learner"]["power"], meta["learner"]["floor"]) == (60.0, 2.0, 0.01)
+
+
+def test_a_bad_wire_in_the_environment_is_refused_before_anything_starts():
+    import os
+
+    r = subprocess.run([sys.executable, "-m", "swarm_cli.main", "up", "--episodes", "1"], capture_output=True,
+                       text=True, timeout=120, env={**os.environ, "FLOCK_WIRE": "pickle"})
+    assert r.returncode == 2 and "FLOCK_WIRE" in r.stderr and "must be binary or json" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
