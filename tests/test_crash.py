@@ -466,8 +466,12 @@ def test_swarm_up_restarts_crashed_nodes_and_the_run_completes(tmp_path):
         os.kill(pid_of(run, "leader"), signal.SIGKILL)
         out, _ = up.communicate(timeout=180)
     finally:
-        if up.poll() is None:
-            up.kill()
+        if up.poll() is None:  # a failed test: the launcher stops its nodes and removes the table
+            up.send_signal(signal.SIGTERM)
+            try:
+                up.wait(30)
+            except subprocess.TimeoutExpired:
+                up.kill()
     reader.join(10)
     assert up.returncode == 0, "".join(lines)[-3000:]
     s = json.loads(out.strip().splitlines()[-1])
