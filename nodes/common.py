@@ -174,9 +174,11 @@ class Node:
         the node drives itself (:meth:`ReceivingLinks.manual`).
 
         ``handler``: instead of the inbox, ``handler(message, key)`` is called on the thread that
-        delivers the message (the subscription's Zenoh callback thread, or for a message a faulty
-        link held back, the links' thread), which spares the main thread one wake per message on
-        the tick's path. An exception in it is printed, kept in :attr:`error` and stops the node.
+        delivers the message: the subscription's Zenoh callback thread, or for a message a faulty
+        link held back, the links' thread or the thread that advanced the tick (the leader's main
+        thread, in :meth:`put`), always under the links' lock. That spares the main thread one
+        wake per message on the tick's path; a handler must not wait for anything its delivering
+        thread may hold. An exception in it is printed, kept in :attr:`error` and stops the node.
         Returns the subscriber."""
         tag = tag or schema
         if handler is not None:

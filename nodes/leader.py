@@ -203,6 +203,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     followers = node.watch_alive("follower")
     others = {r: node.watch_alive(r) for r in filter(None, args.wait_nodes.split(","))}
     acks: dict[tuple[int, int], set[str]] = {}
+    # on_ack runs under the links' lock, on Zenoh's thread or (acks held back by a fault in ticks)
+    # on this thread inside node.put: never call node.put while holding acks_lock
     acks_lock = threading.Lock()
     awaited: dict = {"tick": None, "nodes": set()}  # the tick the main thread waits for, and from whom
 

@@ -14,10 +14,13 @@ session does not survive fork.
 
 Zenoh's own threads: unless ``ZENOH_RUNTIME`` is set in the environment, importing this
 module sets it to :data:`ZENOH_RUNTIME` before any session opens, which hands Zenoh's
-receive, transmit, accept and network runtimes over to one application worker thread. A
-swarm's nodes share two cores, and one thread per process instead of five spares the thread
-wake-ups of every message: 10 % more lockstep ticks per second and 10 % less CPU per tick in
-the leader (docs/benchmarks.md).
+receive, transmit, accept and network runtimes over to the application runtime, with two
+worker threads. A swarm's nodes share two cores, and two threads per process instead of five
+spare thread wake-ups on every message (about 10 % more lockstep ticks per second and less
+CPU per tick in the leader, docs/benchmarks.md). Not one thread: a one-worker runtime is what
+Zenoh's peer-churn deadlock needs (eclipse-zenoh/zenoh#2581, fixed upstream in PR #2779,
+which this project's eclipse-zenoh may predate), and one measured no faster than two here.
+``ZENOH_RUNTIME='()'`` restores Zenoh's own defaults.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app), " \
-                "app: (worker_threads: 1))"
+                "app: (worker_threads: 2))"
 """The default of the ``ZENOH_RUNTIME`` environment variable (Zenoh's runtime configuration, RON)."""
 os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)  # read by Zenoh when its first session opens
 

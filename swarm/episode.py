@@ -219,9 +219,10 @@ def follower_episodes(qt, f0, f1, key_u, key_n, steps, leader, use_model, disp, 
     its next step), so the group's random table reads overlap instead of following each other.
     ``width`` 1 is one follower after the other, the order of the first version of this kernel.
 
-    It runs without the GIL (``nogil``; numba's parallel launch releases it too, a serial
-    build would not): while a pass plans, the other threads of its process (a planner node's
-    Zenoh callbacks and links) keep running (tested).
+    It runs without the GIL (declared ``nogil``; numba's parallel launch releases it as well,
+    a serial build without ``nogil`` would not): while a pass plans, the other threads of its
+    process (a planner node's Zenoh callbacks and links) keep running (tests/test_learners.py
+    checks both the declaration and that another thread runs during a pass).
 
     ``record`` (n_rec, steps, 9) receives (x, y, ψ, p, a, x', y', ψ', φ') of the first n_rec
     followers for model learning (NaN where a follower no longer flies). Followers start uniformly

@@ -119,7 +119,7 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
         load_config(faults)  # --faults, or FLOCK_FAULTS, which every node inherits
     except (ValueError, OSError) as exc:
         raise click.BadParameter(f"{exc}", param_hint="--faults" if faults else "FLOCK_FAULTS") from None
-    if wire is None and os.environ.get("FLOCK_WIRE", "binary") not in ("binary", "json"):
+    if wire is None and (os.environ.get("FLOCK_WIRE") or "binary") not in ("binary", "json"):
         raise click.BadParameter(f"must be binary or json, got {os.environ['FLOCK_WIRE']!r}", param_hint="FLOCK_WIRE")
     if zenoh_config is not None:
         from shared.session import config_protocol

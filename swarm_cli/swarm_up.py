@@ -220,20 +220,25 @@ def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say, env: 
         subs = [session.declare_subscriber(keys.gamma, on_gamma), session.declare_subscriber(keys.clock, on_clock)]
         last_gamma = None
         warned: set[str] = set()
+        ended = False  # the leader's 'done' went out: the run is over and nothing is restarted
         while True:
             if leader.popen.poll() is not None:
-                if leader.popen.returncode == 0 or leader.restarts >= cfg.restart:
+                if leader.popen.returncode == 0 or ended or leader.restarts >= cfg.restart:
                     break  # the run has ended (or its leader cannot be restarted)
                 _restart(leader, env, say)
             time.sleep(0.2)
             while events:
                 kind, m = events.pop(0)
+                if kind == "clock" and m["phase"] == "done":
+                    ended = True
                 if kind == "gamma":
                     last_gamma = m
                     say(f"  episode {m['episode']:4d}  Γ_Ave {m['gamma_ave']:9.3f}  σ {m['sigma']:8.3f}")
                 elif m["phase"] == "end" and (m["episode"] + 1) % max(1, cfg.episodes // 10) == 0:
                     g = f"  (last Γ_Ave {last_gamma['gamma_ave']:.3f})" if last_gamma else ""
                     say(f"  episode {m['episode'] + 1}/{cfg.episodes} done, {m['followers']} followers alive{g}")
+            if ended or leader.popen.poll() is not None:
+                continue  # the run is ending (or its leader is to be restarted first)
             for p in procs:
                 if p is leader or p.popen.poll() in (None, 0):
                     continue

@@ -699,7 +699,12 @@ def test_the_planner_warm_up_touches_neither_table_nor_models():
 
 def test_planning_releases_the_gil_so_the_planner_nodes_other_threads_keep_running():
     """follower_episodes runs without the GIL: a Python thread (in a planner node: its Zenoh
-    callbacks and links) keeps running while a pass plans, not only between its chunks."""
+    callbacks and links) keeps running while a pass plans, not only between its chunks. (numba's
+    parallel launch releases the GIL by itself; the kernel is also declared nogil, so that a
+    one-thread or serial build would too.)"""
+    from swarm.episode import follower_episodes
+
+    assert follower_episodes.targetoptions.get("nogil") is True
     import threading
     import time
 

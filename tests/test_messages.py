@@ -314,3 +314,22 @@ def test_the_wire_comes_from_the_flag_then_the_environment():
     assert wire_of("binary", {"FLOCK_WIRE": "json"}) == "binary"
     with pytest.raises(SystemExit, match="FLOCK_WIRE"):
         wire_of(None, {"FLOCK_WIRE": "pickle"})
+
+
+def test_the_layout_table_in_the_documentation_matches_the_code():
+    """docs/emulator.md's table of the binary layout (what a client in another language reads):
+    each schema's fields, struct format and byte count agree with shared.messages."""
+    import re
+    import struct
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "emulator.md").read_text()
+    rows = re.findall(r"^\| `(\w+)` \| (.+?) \(`(<\w+)`, (\d+) bytes\) \|$", doc, re.M)
+    assert {r[0] for r in rows} == set(BINARY_LAYOUTS)
+    for schema, fields, fmt, size in rows:
+        names = re.sub(r"\s*\([^)]*\)", "", fields).split(", ")  # "learning (0/1)" -> "learning"
+        assert names == [n for n, _ in BINARY_LAYOUTS[schema]], schema
+        assert fmt == "<" + "".join(c for _, c in BINARY_LAYOUTS[schema]) == DOC_LAYOUT[schema][2], schema
+        assert int(size) == struct.calcsize(fmt), (schema, size, struct.calcsize(fmt))
+    codes = dict(re.findall(r"(\d) `(\w+)`", doc.split("schema code:", 1)[1].split("|", 1)[0]))
+    assert {name: int(c) for c, name in codes.items()} == BINARY_CODES
