@@ -328,8 +328,12 @@ def train(algorithm, alpha, model_name, followers, planner_agents, planner_budge
 @click.option("--stride", type=click.IntRange(1), default=None,
               help="Measure Γ_Ave every STRIDE episodes (default: 1 at full scale, as the thesis; 2 with --quick).")
 @click.option("--threads", type=click.IntRange(1), default=None, help="Numba threads (default: all cores).")
+@click.option("--start", default="grid", show_default=True,
+              help="Followers' start distribution, for training and for the controlled evaluation set alike: grid "
+                   "(uniform over X², the default), annulus, or disc:R (disc:100 comes closest to the thesis's Γ "
+                   "level; docs/results.md). Use its own --out folder: a folder's runs are of one distribution.")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary as the last line.")
-def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, as_json):
+def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, start, as_json):
     """Reproduce the thesis's Experiment I (M1) or II (M2) end to end.
 
     \b
@@ -358,13 +362,24 @@ def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, as_js
         raise click.BadParameter(str(exc)) from None
     cache: dict[str, Any] = {}
 
+    try:
+        from swarm.starts import parse_start
+
+        parse_start(start)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--start") from None
+
     def evaluator_for(model: Model):
         if model.name not in cache:
-            cache[model.name] = make_evaluator(model, None, 1000, 120, "grid")
+            cache[model.name] = make_evaluator(model, None, 1000, 120, start)
         return cache[model.name]
 
     if experiment == "exp3":
         from evaluation.exp3 import markdown, run_grid
+
+        if start != "grid":
+            raise click.BadParameter("exp3 flies the policies of exp1 on its own sets; it takes no --start",
+                                     param_hint="--start")
 
         src = out_dir / "exp1"
         qdp_path, learned = src / "qdp_M1.npz", src / "runs" / "Q_var.npz"
@@ -409,7 +424,7 @@ def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, as_js
     with StopFlag() as stop:
         try:
             summary = run_reproduce(experiment, out_dir, quick, seed, progress, evaluator_for, stop=stop,
-                                    episodes=episodes, stride=stride)
+                                    episodes=episodes, stride=stride, start=start)
         except FileNotFoundError as exc:
             raise click.ClickException(str(exc)) from None
         except KeyboardInterrupt as exc:

@@ -73,12 +73,12 @@ def _config_differences(meta: dict[str, Any], model: Model, cfg: LearnerConfig) 
     return ", ".join(diffs)
 
 
-def run_specs(scale: Scale, seed: int, episodes: int | None = None) -> list[LearnerConfig]:
+def run_specs(scale: Scale, seed: int, episodes: int | None = None, start: str = "grid") -> list[LearnerConfig]:
     ep = episodes or scale.episodes
-    specs = [LearnerConfig(algorithm="q", alpha=a, followers=scale.followers, episodes=ep, seed=seed)
+    specs = [LearnerConfig(algorithm="q", alpha=a, followers=scale.followers, episodes=ep, seed=seed, start=start)
              for a in ALPHAS]
     specs += [LearnerConfig(algorithm="dyna", alpha=a, followers=scale.dyna_online, planner_agents=p, episodes=ep,
-                            seed=seed) for p in scale.planners for a in ALPHAS]
+                            seed=seed, start=start) for p in scale.planners for a in ALPHAS]
     return specs
 
 
@@ -130,8 +130,10 @@ def write_table(out: Path, name: str, title: str, header: list[str], rows: list[
 
 def reproduce(exp: str, out_root: Path, quick: bool, seed: int, progress: Callable[[str], None],
               evaluator_for: Callable[[Model], Any], stop=None, episodes: int | None = None,
-              stride: int | None = None) -> dict[str, Any]:
-    """Run Experiment I (``exp1``) or II (``exp2``) and write its tables and figures."""
+              stride: int | None = None, start: str = "grid") -> dict[str, Any]:
+    """Run Experiment I (``exp1``) or II (``exp2``) and write its tables and figures. ``start``:
+    the followers' start distribution of every learner (``evaluator_for`` builds the evaluation
+    sets on the same one); the folder's QDP policies must have been evaluated on it."""
     from evaluation import plots
     from evaluation.stats import paired_rows, two_sample_rows
 
@@ -145,7 +147,7 @@ def reproduce(exp: str, out_root: Path, quick: bool, seed: int, progress: Callab
     t_start = time.perf_counter()
     model = M1 if exp == "exp1" else M2
     if exp == "exp2":  # check the prerequisite before any work
-        src = run_file(out_root / "exp1", run_specs(scale, seed)[0])  # F_Q(0.1) of Exp I
+        src = run_file(out_root / "exp1", run_specs(scale, seed, start=start)[0])  # F_Q(0.1) of Exp I
         if not src.exists():
             raise FileNotFoundError(f"Experiment II starts from F_Q(0.1) of Experiment I ({src}); "
                                     f"run `swarm reproduce exp1{' --quick' if quick else ''}` first")
@@ -157,6 +159,10 @@ def reproduce(exp: str, out_root: Path, quick: bool, seed: int, progress: Callab
         progress(f"[{exp}] QDP F_DP(1..{scale.qdp_backups}) in M1 (S={scale.qdp_samples}) ...")
         _run_qdp(qdp_path, scale, evaluator_for, progress)
     qmeta = read_meta(qdp_path)
+    q_start = qmeta.get("evalset", {}).get("start", "grid")
+    if q_start != start:
+        raise FileNotFoundError(f"{qdp_path} holds F_DP evaluated from {q_start!r} starts, not {start!r}: give "
+                                f"--start {q_start}, or another --out folder for {start!r}")
     dp6 = load_policy(f"{qdp_path}:6")
     g_dp6 = ev.gamma(dp6.actions)
     bench = float(g_dp6.mean())
@@ -167,7 +173,7 @@ def reproduce(exp: str, out_root: Path, quick: bool, seed: int, progress: Callab
     if exp == "exp2":
         init_q, _ = load_q(src)
     results: dict[str, dict[str, Any]] = {}
-    for cfg in run_specs(scale, seed, episodes):
+    for cfg in run_specs(scale, seed, episodes, start):
         path = run_file(out, cfg)
         label = _label(cfg, scale)
         if path.exists():
@@ -197,6 +203,7 @@ def reproduce(exp: str, out_root: Path, quick: bool, seed: int, progress: Callab
     _figures(exp, out, plots, qmeta, ev, gammas, results, bench, dp6, scale)
     summary["seconds"] = time.perf_counter() - t_start
     summary["quick"] = quick
+    summary["start"] = start
     (out / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=True))
     return summary
 

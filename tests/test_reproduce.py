@@ -78,3 +78,23 @@ def test_a_rerun_reuses_a_run_only_if_its_settings_match():
     short = {"learner": cfg.with_(episodes=300).to_dict(), "model": M1.to_dict()}
     assert "episodes 300 ≠ 1000" in _config_differences(short, M1, cfg)
     assert "model 'M1' ≠ 'M2'" in _config_differences(meta, M2, cfg)
+
+
+def test_a_start_distribution_applies_to_every_learner_and_the_evaluation_and_folders_do_not_mix(out, tmp_path):
+    d, grid_summary = out
+    r = _swarm("reproduce", "exp1", "--quick", "--episodes", "3", "--out", str(d), "--start", "disc:100")
+    assert r.returncode == 1 and "evaluated from 'grid' starts, not 'disc:100'" in r.stderr, r.stderr[-2000:]
+    r = _swarm("reproduce", "exp1", "--quick", "--episodes", "2", "--out", str(tmp_path), "--start", "disc:100",
+               "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads(r.stdout.strip().splitlines()[-1])
+    assert s["start"] == "disc:100" and grid_summary["start"] == "grid"
+    from swarm_cli.storage import read_meta
+
+    meta = read_meta(tmp_path / "exp1" / "runs" / "Q_var.npz")
+    assert meta["learner"]["start"] == "disc:100" and meta["evalset"]["start"] == "disc:100"
+    assert read_meta(tmp_path / "exp1" / "qdp_M1.npz")["evalset"]["start"] == "disc:100"
+    # the same F_DP(6) flies much better from the disc than from the whole grid (3.5 against 6.9 at full scale)
+    assert s["benchmark_gamma_ave"] < 0.75 * grid_summary["benchmark_gamma_ave"]
+    bad = _swarm("reproduce", "exp1", "--quick", "--start", "disc:-3", "--out", str(tmp_path / "x"))
+    assert bad.returncode == 2 and "--start" in bad.stderr
