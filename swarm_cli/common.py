@@ -53,7 +53,8 @@ def eval_options(f):
         click.option("--steps", type=click.IntRange(1), default=120, show_default=True,
                      help="Steps per evaluation trajectory."),
         click.option("--start", default="grid", show_default=True,
-                     help="Followers' start positions: grid (uniform over X²), annulus, or disc:R."),
+                     help="Start positions of the evaluation set's followers: grid (uniform over X²), annulus, or "
+                          "disc:R."),
     ]
     for o in reversed(opts):
         f = o(f)

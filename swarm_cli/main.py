@@ -235,6 +235,9 @@ def compare(policies, baseline, model_name, confidence, markdown, csv_path, subs
 @click.option("--alpha-params", default="120,3,0.005", show_default=True, metavar="RHO,P,FLOOR",
               help="ϱ, p and ς of the variable α (3.18): α = max(min(1, (|δ|/ϱ)^p), ς).")
 @click.option("--seed", type=click.IntRange(0), default=0, show_default=True, help="Seed of the run.")
+@click.option("--train-start", default="grid", show_default=True,
+              help="The training followers' start distribution: grid (uniform over X²), annulus, or disc:R. "
+                   "--start sets the evaluation set's, independently.")
 @click.option("--init", "init_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Start from the Q-table of this file (e.g. an Experiment I result for Experiment II).")
 @click.option("--stride", type=click.IntRange(1), default=1, show_default=True,
@@ -248,12 +251,13 @@ def compare(policies, baseline, model_name, confidence, markdown, csv_path, subs
 @eval_options
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary as the last line.")
 def train(algorithm, alpha, model_name, followers, planner_agents, planner_budget, model_kind, episodes, epsilon,
-          alpha_params, seed, init_path, stride, benchmark_addr, threads, output, force, substeps, eval_seed,
-          trajectories, steps, start, as_json):
+          alpha_params, seed, train_start, init_path, stride, benchmark_addr, threads, output, force, substeps,
+          eval_seed, trajectories, steps, start, as_json):
     """Train Q-flocking or Dyna-Q-flocking in process, with a learning curve of Γ_Ave.
 
     The greedy policy is flown on the controlled set at the start of every STRIDE-th
     episode. Ctrl-C stops after the current episode and saves what has been learned.
+    The training followers start as --train-start says, the evaluation set as --start says.
     """
     from swarm.trainer import LearnerConfig, episodes_to_benchmark, set_threads
 
@@ -273,7 +277,7 @@ def train(algorithm, alpha, model_name, followers, planner_agents, planner_budge
     try:
         cfg = LearnerConfig(algorithm=algorithm, alpha=alpha, followers=followers or 0, planner_agents=planner_agents,
                             planner_budget=planner_budget, model_kind=model_kind, episodes=episodes, epsilon=epsilon,
-                            seed=seed, rho=rho, power=power, floor=floor)
+                            seed=seed, rho=rho, power=power, floor=floor, start=train_start)
         set_threads(threads)
     except ValueError as exc:
         raise click.BadParameter(str(exc)) from None

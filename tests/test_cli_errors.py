@@ -19,6 +19,7 @@ import pytest
     (["train", "--alpha-params", "inf,3,0.005", "--episodes", "1"], "rho > 0"),
     (["train", "--alpha", "0.1", "--alpha-params", "60,3,0.005", "--episodes", "1"], "only to the variable α"),
     (["up", "--wire", "pickle"], "'pickle' is not one of 'binary', 'json'"),
+    (["train", "--train-start", "disc:-5", "--episodes", "1"], "disc"),
     (["up", "--restart", "-1"], "-1 is not in the range x>=0"),
     (["node", "follower", "--run", "r1", "--table", "t", "--wire", "pickle"], "invalid choice: 'pickle'"),
 ])
@@ -28,16 +29,19 @@ def test_bad_values_get_a_clear_error(args, words):
     assert words in r.stderr and "Traceback" not in r.stderr
 
 
-def test_train_keeps_the_variable_alpha_parameters_it_was_given(tmp_path):
+def test_train_keeps_the_variable_alpha_parameters_and_the_two_start_distributions_it_was_given(tmp_path):
     from swarm_cli.storage import load_q
 
     out = tmp_path / "fq.npz"
     r = subprocess.run([sys.executable, "-m", "swarm_cli.main", "train", "--alpha-params", "60,2,0.01",
-                        "--followers", "20", "--episodes", "2", "--trajectories", "4", "--steps", "5", "-o", str(out)],
+                        "--followers", "20", "--episodes", "2", "--trajectories", "4", "--steps", "5",
+                        "--train-start", "disc:100", "--start", "annulus", "-o", str(out)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     _, meta = load_q(out)
     assert (meta["learner"]["rho"], meta["learner"]["power"], meta["learner"]["floor"]) == (60.0, 2.0, 0.01)
+    # training from the disc, evaluation from the annulus: --start alone never changes the training
+    assert meta["learner"]["start"] == "disc:100" and meta["evalset"]["start"] == "annulus"
 
 
 def test_a_bad_wire_in_the_environment_is_refused_before_anything_starts():
