@@ -418,7 +418,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def analyse(a, run, out, tap_out, rec_out, ck, sw, kills, problems) -> dict[str, Any]:
     from evaluation.analyze import analyze
-    from shared.qtable import load_checkpoint
+    from shared.checkpoint import load_checkpoint
 
     base = f"flock/{run}"
     res: dict[str, Any] = {"kills": len(kills), "restarts": dict(Counter(k["role"] for k in kills)),

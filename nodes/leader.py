@@ -121,7 +121,8 @@ def open_table(name: str, run: str, *, create: bool, resume: bool, checkpoint: s
     ``restored`` (``--resume``, the segment was gone: re-created from the checkpoint). Raises
     SystemExit with a clear message when there is nothing to resume from.
     """
-    from shared.qtable import SharedQTable, load_checkpoint
+    from shared.checkpoint import load_checkpoint
+    from shared.qtable import SharedQTable
 
     if not resume:
         if create:

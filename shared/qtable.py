@@ -59,26 +59,23 @@ after opening it, for attachers *and* for the creator (on Python >= 3.13 it pass
 - the creator's exit does not remove it either: the owner removes it explicitly, exactly once,
   with :meth:`SharedQTable.unlink` (idempotent; ``with SharedQTable.create(...)`` does it on
   exit). If the creator crashes, the segment survives, which keeps the learned table for
-  inspection or checkpointing; :func:`clean_stale` (the ``swarm clean`` command) removes
-  segments whose creator pid is dead;
+  inspection or checkpointing; :func:`shared.segments.clean_stale` (the ``swarm clean`` command)
+  removes segments whose creator pid is dead;
 - a process that takes over from a crashed creator calls :meth:`SharedQTable.adopt`: it writes
   its own pid into the header's creator field and becomes the owner, so the segment is still
   removed exactly once, by whoever owns it when the run ends.
 
-Because the tracker is bypassed, :meth:`SharedQTable.unlink` and :func:`clean_stale` call
+Because the tracker is bypassed, :meth:`SharedQTable.unlink` and ``clean_stale`` call
 ``shm_unlink`` directly, never ``SharedMemory.unlink`` (which would send the tracker a second
 UNREGISTER). Caveat: children started with ``multiprocessing`` (spawn) share the parent's tracker;
 concurrent register/unregister pairs from several of them can make that tracker print a harmless
 ``KeyError`` traceback. Children started with ``subprocess`` have their own tracker.
 
-Checkpoints
------------
-:meth:`SharedQTable.checkpoint` writes an uncompressed ``.npz`` (``np.savez``, no pickled
-objects): ``q`` (the table), ``run_id`` (str scalar), ``episode`` (u64 scalar), ``shape`` (i64),
-``version`` (u32 scalar). It writes a temporary file in the destination directory, fsyncs it,
-``os.replace``s it over the destination and fsyncs the directory: a reader sees either the old
-checkpoint or the new one, never a partial file. With writers active the snapshot is not a single
-point in time (cells are copied while they are updated), which Hogwild tolerates.
+Checkpoints and housekeeping
+----------------------------
+:meth:`SharedQTable.checkpoint` and :meth:`SharedQTable.restore` use the atomic ``.npz`` files
+of :mod:`shared.checkpoint`; :mod:`shared.segments` lists the segments in /dev/shm and removes
+stale ones (``swarm clean``).
 """
 
 from __future__ import annotations
@@ -89,8 +86,6 @@ import mmap
 import os
 import re
 import struct
-import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from multiprocessing import resource_tracker, shared_memory
@@ -115,11 +110,7 @@ __all__ = [
     "MAGIC",
     "NAME_PREFIX",
     "SHM_DIR",
-    "Checkpoint",
     "SharedQTable",
-    "clean_stale",
-    "list_segments",
-    "load_checkpoint",
     "read_header",
     "validate_name",
 ]
@@ -574,7 +565,9 @@ class SharedQTable:
     def checkpoint(self, path: str | os.PathLike) -> Path:
         """Write the table, run id, episode and shape to ``path`` atomically (see module docstring)."""
         self._check_open()
-        return _write_checkpoint(Path(path), self._q, self._run_id, self.episode)
+        from .checkpoint import write_checkpoint
+
+        return write_checkpoint(Path(path), self._q, self._run_id, self.episode)
 
     def restore(self, path: str | os.PathLike, *, require_same_run: bool = False) -> int:
         """Copy a checkpoint into the table and set the episode counter; return the episode.
@@ -585,6 +578,8 @@ class SharedQTable:
         self._check_open()
         if not self._writer:
             raise PermissionError("read-only handle (attached with writer=False) cannot restore")
+        from .checkpoint import load_checkpoint
+
         ck = load_checkpoint(path)
         if ck.shape != self._shape:
             raise ValueError(f"checkpoint {path} has shape {ck.shape}, the table {self._shape}")
@@ -595,86 +590,7 @@ class SharedQTable:
         return ck.episode
 
 
-# --------------------------------------------------------------------------- checkpoint files
-
-
-@dataclass(frozen=True)
-class Checkpoint:
-    """A loaded checkpoint: a private (not shared) copy of the table and its header fields."""
-
-    q: np.ndarray
-    run_id: str
-    episode: int
-    shape: tuple[int, ...]
-    version: int
-
-
-def _fsync_dir(d: Path) -> None:
-    try:
-        fd = os.open(d, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover
-        pass
-    finally:
-        os.close(fd)
-
-
-def _write_checkpoint(path: Path, q: np.ndarray, run_id: str, episode: int) -> Path:
-    path = path.absolute()
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(
-                f,
-                q=q,
-                run_id=np.array(run_id),
-                episode=np.array(episode, dtype=np.uint64),
-                shape=np.array(q.shape, dtype=np.int64),
-                version=np.array(LAYOUT_VERSION, dtype=np.uint32),
-            )
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_dir(path.parent)
-    return path
-
-
-def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
-    """Read and validate a checkpoint written by :meth:`SharedQTable.checkpoint` (no pickle).
-
-    Raises ValueError if a field is missing, the dtype is not float32, the stored shape does not
-    match the array, or the table holds NaN/inf.
-    """
-    with np.load(path, allow_pickle=False) as z:
-        missing = {"q", "run_id", "episode", "shape"} - set(z.files)
-        if missing:
-            raise ValueError(f"checkpoint {path} lacks {sorted(missing)}")
-        q = z["q"]
-        run_id = str(z["run_id"][()])
-        episode = int(z["episode"][()])
-        shape = tuple(int(n) for n in z["shape"])
-        version = int(z["version"][()]) if "version" in z.files else LAYOUT_VERSION
-    if q.dtype != np.float32:
-        raise ValueError(f"checkpoint {path} holds a {q.dtype} table, not float32")
-    if q.shape != shape:
-        raise ValueError(f"checkpoint {path} is inconsistent: array shape {q.shape}, recorded shape {shape}")
-    if not np.isfinite(q).all():
-        raise ValueError(f"checkpoint {path} holds non-finite values (NaN or inf)")
-    if episode < 0:
-        raise ValueError(f"checkpoint {path} has a negative episode {episode}")
-    return Checkpoint(q=q, run_id=run_id, episode=episode, shape=shape, version=version)
-
-
-# --------------------------------------------------------------------------- housekeeping
+# --------------------------------------------------------------------------- processes
 
 
 def _pid_alive(pid: int) -> bool:
@@ -696,65 +612,3 @@ def _pid_alive(pid: int) -> bool:
         return state not in (b"Z", b"X")
     except (OSError, IndexError):
         return True
-
-
-def list_segments(prefix: str = NAME_PREFIX) -> list[dict[str, Any]]:
-    """Describe every segment in /dev/shm whose name starts with ``prefix``, sorted by name.
-
-    Each dict: ``name``, ``size`` (bytes), ``run_id``, ``creator_pid``, ``creator_alive``,
-    ``episode``, ``writers``, ``shape``, ``created``, ``valid`` and ``error``. The header is read
-    with a plain ``read`` (nothing mapped, no resource tracker). For a segment with a foreign or
-    unreadable header the header fields are None, ``valid`` is False and ``error`` says why.
-    """
-    if not SHM_DIR.is_dir():
-        return []
-    out = []
-    for entry in sorted(os.scandir(SHM_DIR), key=lambda e: e.name):
-        if not entry.name.startswith(prefix):
-            continue
-        info: dict[str, Any] = dict(
-            name=entry.name, size=None, run_id=None, creator_pid=None, creator_alive=None, episode=None,
-            writers=None, shape=None, created=None, valid=False, error=None,
-        )  # fmt: skip
-        try:
-            fd = os.open(entry.path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
-            try:
-                info["size"] = os.fstat(fd).st_size
-                raw = os.pread(fd, HEADER_SIZE, 0)
-            finally:
-                os.close(fd)
-            h = read_header(raw, info["size"])
-        except FileNotFoundError:
-            continue  # removed meanwhile
-        except (OSError, ValueError) as e:
-            info["error"] = str(e)
-            out.append(info)
-            continue
-        info.update(
-            run_id=h.run_id, creator_pid=h.creator_pid, creator_alive=_pid_alive(h.creator_pid), episode=h.episode,
-            writers=h.writers, shape=h.shape, created=h.created, valid=True,
-        )  # fmt: skip
-        out.append(info)
-    return out
-
-
-def clean_stale(prefix: str = NAME_PREFIX, all: bool = False) -> list[str]:
-    """Remove segments whose creator process is dead (every matching one with ``all=True``).
-
-    Segments with an unreadable or foreign header are only removed with ``all=True``. A segment
-    whose creator died but which attachers still map keeps working for them; only the name goes.
-    Returns the names removed.
-    """
-    removed = []
-    for seg in list_segments(prefix):
-        if not all and not (seg["valid"] and seg["creator_alive"] is False):
-            continue
-        try:
-            _shm_unlink(seg["name"])
-        except FileNotFoundError:
-            continue
-        except OSError as e:
-            print(f"clean_stale: cannot remove {seg['name']}: {e}", file=sys.stderr)
-            continue
-        removed.append(seg["name"])
-    return removed

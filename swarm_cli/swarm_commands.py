@@ -154,7 +154,7 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary as the last line.")
 def clean(remove_all, as_json):
     """Remove stale shared-memory Q-tables (/dev/shm/flocking-*) whose creator has died."""
-    from shared.qtable import clean_stale, list_segments
+    from shared.segments import clean_stale, list_segments
 
     before = list_segments()
     removed = clean_stale(all=remove_all)

@@ -31,8 +31,10 @@ import pytest
 from helpers import pid_of, procs_of
 
 from evaluation.analyze import analyze
+from shared.checkpoint import load_checkpoint
 from shared.messages import decode
-from shared.qtable import SHM_DIR, SharedQTable, clean_stale, list_segments, load_checkpoint
+from shared.qtable import SHM_DIR, SharedQTable
+from shared.segments import clean_stale, list_segments
 from shared.session import SessionSpec, free_port, open_session
 
 pytestmark = pytest.mark.skipif(not SHM_DIR.is_dir(), reason="needs /dev/shm (Linux POSIX shared memory)")

@@ -16,14 +16,9 @@ import numpy as np
 import pytest
 
 from shared import qtable
-from shared.qtable import (
-    DATA_OFFSET,
-    SHM_DIR,
-    SharedQTable,
-    clean_stale,
-    list_segments,
-    load_checkpoint,
-)
+from shared.checkpoint import load_checkpoint
+from shared.qtable import DATA_OFFSET, SHM_DIR, SharedQTable
+from shared.segments import clean_stale, list_segments
 from swarm.grid import Q_SHAPE
 
 pytestmark = pytest.mark.skipif(not SHM_DIR.is_dir(), reason="needs /dev/shm (Linux POSIX shared memory)")

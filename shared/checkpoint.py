@@ -1,0 +1,99 @@
+"""Checkpoint files of the shared Q-table (:meth:`shared.qtable.SharedQTable.checkpoint`).
+
+An uncompressed ``.npz`` (``np.savez``, no pickled objects): ``q`` (the table), ``run_id`` (str
+scalar), ``episode`` (u64 scalar), ``shape`` (i64), ``version`` (u32 scalar). It is written to a
+temporary file in the destination directory, fsynced, ``os.replace``d over the destination, and
+the directory fsynced: a reader sees either the old checkpoint or the new one, never a partial
+file. With writers active the snapshot is not a single point in time (cells are copied while
+they are updated), which Hogwild tolerates.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .qtable import LAYOUT_VERSION
+
+__all__ = ["Checkpoint", "load_checkpoint", "write_checkpoint"]
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """A loaded checkpoint: a private (not shared) copy of the table and its header fields."""
+
+    q: np.ndarray
+    run_id: str
+    episode: int
+    shape: tuple[int, ...]
+    version: int
+
+
+def _fsync_dir(d: Path) -> None:
+    try:
+        fd = os.open(d, os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms without directory fds
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_checkpoint(path: Path, q: np.ndarray, run_id: str, episode: int) -> Path:
+    """Write ``q`` with its run id and episode to ``path`` atomically (module docstring)."""
+    path = path.absolute()
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(
+                f,
+                q=q,
+                run_id=np.array(run_id),
+                episode=np.array(episode, dtype=np.uint64),
+                shape=np.array(q.shape, dtype=np.int64),
+                version=np.array(LAYOUT_VERSION, dtype=np.uint32),
+            )
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    _fsync_dir(path.parent)
+    return path
+
+
+def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
+    """Read and validate a checkpoint written by :meth:`SharedQTable.checkpoint` (no pickle).
+
+    Raises ValueError if a field is missing, the dtype is not float32, the stored shape does not
+    match the array, or the table holds NaN/inf.
+    """
+    with np.load(path, allow_pickle=False) as z:
+        missing = {"q", "run_id", "episode", "shape"} - set(z.files)
+        if missing:
+            raise ValueError(f"checkpoint {path} lacks {sorted(missing)}")
+        q = z["q"]
+        run_id = str(z["run_id"][()])
+        episode = int(z["episode"][()])
+        shape = tuple(int(n) for n in z["shape"])
+        version = int(z["version"][()]) if "version" in z.files else LAYOUT_VERSION
+    if q.dtype != np.float32:
+        raise ValueError(f"checkpoint {path} holds a {q.dtype} table, not float32")
+    if q.shape != shape:
+        raise ValueError(f"checkpoint {path} is inconsistent: array shape {q.shape}, recorded shape {shape}")
+    if not np.isfinite(q).all():
+        raise ValueError(f"checkpoint {path} holds non-finite values (NaN or inf)")
+    if episode < 0:
+        raise ValueError(f"checkpoint {path} has a negative episode {episode}")
+    return Checkpoint(q=q, run_id=run_id, episode=episode, shape=shape, version=version)
