@@ -417,16 +417,15 @@ def _unpack(data: bytes, schema: str, run: str | None) -> dict[str, Any]:
     st = _STRUCTS[name]
     if len(data) - at != st.size:
         raise MessageError(f"binary {name}: {len(data) - at} bytes of fields, expected {st.size}")
-    values = st.unpack_from(data, at)
-    fields = dict(zip(_NAMES[name], values, strict=True))
+    fields = dict(zip(_NAMES[name], st.unpack_from(data, at), strict=True))
     if name == "transition":
-        if values[0] > 1:
-            raise MessageError(f"binary transition: agent code {values[0]} is not 0 (leader) or 1 (follower)")
-        fields["agent"] = _AGENTS[values[0]]
+        if fields["agent"] > 1:
+            raise MessageError(f"binary transition: agent code {fields['agent']} is not 0 (leader) or 1 (follower)")
+        fields["agent"] = _AGENTS[fields["agent"]]
     if name == "follower_state":
-        if values[11] > 1:
-            raise MessageError(f"binary follower_state: learning {values[11]} is not 0 or 1")
-        fields["learning"] = bool(values[11])
+        if fields["learning"] > 1:
+            raise MessageError(f"binary follower_state: learning {fields['learning']} is not 0 or 1")
+        fields["learning"] = bool(fields["learning"])
     obj.update(fields)
     return obj
 
