@@ -134,6 +134,12 @@ class Node:
             self._pubs[key] = self.session.declare_publisher(key, **PUB_QOS)
         return self._pubs[key]
 
+    def heard(self, key: str) -> bool:
+        """Whether a subscriber anywhere matches ``key`` now (Zenoh's matching status, the routing
+        table that :meth:`put` itself goes by): a message nobody would receive need not be built.
+        About 0.3 µs; the nodes ask it once per tick for their high-rate streams."""
+        return bool(self.publisher(key).matching_status.matching)
+
     def put(self, key: str, schema: str, **fields: Any) -> None:
         self.publisher(key).put(encode_wire(self.wire, schema, self.run, **fields))
         self.counters[f"sent_{schema}"] += 1

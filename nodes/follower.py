@@ -70,6 +70,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     # The leader's broadcast: every tick is acted on, but its content goes through this link
     # (clean unless a rule matches), driven here rather than in Node.subscribe
     link = node.links.manual(node.keys.leader_state)
+    clean = node.links.rule_of(node.keys.leader_state) is None
     rows = nominal_rows(tr.bank.tan_integral)
     state_key = node.keys.follower_state(node.name)
     trans_key = node.keys.follower_transition(node.name)
@@ -90,6 +91,12 @@ def run_from_args(args: argparse.Namespace) -> int:
                 st["newest"] = msg  # the start is known exactly
             elif e != batch.episode:
                 return  # joined mid-episode: wait for the next episode's first tick
+            elif clean:  # no fault on the broadcast: what arrives is the newest, counted as the link would
+                with node.links.lock:
+                    link.counters["offered"] += 1
+                    link.counters["delivered"] += 1
+                if k > st["newest"]["tick"]:
+                    st["newest"] = msg
             else:
                 with node.links.lock:
                     now = float(k) if link.faults.unit == "ticks" else time.time() * 1000.0
@@ -108,16 +115,19 @@ def run_from_args(args: argparse.Namespace) -> int:
             # the acknowledgement first: it is all the leader waits for, the samples follow
             node.put(ack_key, "ack", node=node.name, episode=e, tick=k, followers=args.count,
                      learning=int(np.count_nonzero(batch.ints[:, 1])))
+            # the samples only if someone listens (recorder, planner, a plain subscriber): building and
+            # validating them is a third of a tick's Python, and Zenoh would route them nowhere
+            send_state, send_tr = node.heard(state_key), node.heard(trans_key)
             for j, fid in enumerate(batch.ids):
                 z = batch.out_z[j]
-                if not math.isnan(z[0]):
+                if send_state and not math.isnan(z[0]):
                     node.put(state_key, "follower_state", node=node.name, follower=int(fid), episode=e, tick=k,
                              x=float(batch.xs[j, 0]), y=float(batch.xs[j, 1]), psi=_wrap(float(batch.xs[j, 2])),
                              roll=int(batch.ints[j, 0]), z1=float(z[0]), z2=float(z[1]), z3=float(z[2]),
                              cost=float(z[3]), learning=bool(batch.ints[j, 1]), leader_tick=int(newest["tick"]),
                              staleness=int(stale))
                 r = batch.out_tr[j]
-                if not math.isnan(r[0]):
+                if send_tr and not math.isnan(r[0]):
                     node.put(trans_key, "transition", node=node.name, agent="follower", follower=int(fid),
                              episode=e, tick=k, x=float(r[0]), y=float(r[1]), psi=_wrap(float(r[2])),
                              roll=int(r[3]), action=int(r[4]), x2=float(r[5]), y2=float(r[6]),

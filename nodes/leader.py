@@ -296,7 +296,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             t_tick = time.perf_counter()
             node.put(node.keys.leader_state, "leader_state", episode=e, tick=k, x=float(row[0]), y=float(row[1]),
                      psi=float(row[2]), roll=int(row[3]), command=int(row[4]), time=time.time())
-            if k > 0:
+            if k > 0 and node.heard(node.keys.leader_transition):  # for the planner and the recorder
                 prev = lead[k - 1]
                 node.put(node.keys.leader_transition, "transition", node=node.name, agent="leader", follower=0,
                          episode=e, tick=k - 1, x=float(prev[0]), y=float(prev[1]), psi=float(prev[2]),

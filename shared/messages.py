@@ -365,9 +365,146 @@ def _ascii(value: Any, what: str) -> bytes:
     return b
 
 
+# --- the fast paths of the binary encoding ---------------------------------------------
+# On the tick's path a node packs and decodes ten of these messages per tick; the general
+# path (build the object, then validate it against its JSON Schema) costs 4-7 µs each, the
+# fast paths about a third of that. They check the same things with the bounds read out of
+# SCHEMAS once: a fast path only ever *accepts*; whatever it does not accept at once goes the
+# general way, which accepts it or raises the precise MessageError. So both paths accept the
+# same messages and give the same bytes and objects (tests/test_messages.py checks it on
+# valid, mutated and random messages).
+
+_U32 = 2 ** 32 - 1
+_FMAX = 1.7976931348623157e308  # the largest finite float64: NaN and ±inf fail lo <= v <= hi
+
+
+def _fast_fields(schema: str) -> tuple[tuple[str, str, Any, Any], ...]:
+    """(name, kind, lo, hi) of each binary field, in layout order. kind: "f" a float64 (an int or
+    float when packing), "i" an integer, "b" a boolean (u8 0/1), "a" the agent (u8 index)."""
+    out = []
+    for name, code in BINARY_LAYOUTS[schema]:
+        spec = SCHEMAS[schema]["properties"][name]
+        t = spec.get("type")
+        if t == "number":
+            out.append((name, "f", float(spec.get("minimum", -_FMAX)), float(spec.get("maximum", _FMAX))))
+        elif t == "integer":
+            top = _U32 if code == "I" else 255
+            out.append((name, "i", max(spec.get("minimum", 0), 0), min(spec.get("maximum", top), top)))
+        elif t == "boolean":
+            out.append((name, "b", 0, 1))
+        elif name == "agent":
+            out.append((name, "a", 0, len(_AGENTS) - 1))
+        else:  # pragma: no cover - a layout change that this table does not know
+            raise AssertionError(f"no fast check for {schema}.{name}")
+    return tuple(out)
+
+
+_FAST = {name: _fast_fields(name) for name in BINARY_LAYOUTS}
+_FAST_LO = {name: tuple(f[2] for f in fs) for name, fs in _FAST.items()}
+_FAST_HI = {name: tuple(f[3] for f in fs) for name, fs in _FAST.items()}
+_FAST_KEYS = {name: frozenset(f[0] for f in fs) | ({"node"} if name in _HAS_NODE else set())
+              for name, fs in _FAST.items()}
+_RUN_RX = re.compile(RUN_PATTERN.strip("^$"))
+_NODE_RX = re.compile(NODE_PATTERN.strip("^$"))
+
+
+@functools.lru_cache(maxsize=1024)
+def _name_bytes(name: str, node: bool) -> bytes | None:
+    """The length-prefixed ASCII bytes of a valid run id (node=False) or node name, else None."""
+    rx = _NODE_RX if node else _RUN_RX
+    if name.__class__ is not str or not name.isascii() or not rx.fullmatch(name):
+        return None
+    return bytes((len(name),)) + name.encode("ascii")
+
+
+@functools.lru_cache(maxsize=1024)
+def _name_of(raw: bytes, node: bool) -> str | None:
+    """A valid run id or node name from its ASCII bytes, else None."""
+    if not raw.isascii():
+        return None
+    name = raw.decode("ascii")
+    return name if (_NODE_RX if node else _RUN_RX).fullmatch(name) else None
+
+
+def _fast_pack(schema: str, run: str, fields: dict[str, Any]) -> bytes | None:
+    """The bytes of a message that passes every check at once, else None (see above)."""
+    if fields.keys() != _FAST_KEYS[schema]:
+        return None
+    r = _name_bytes(run, False)
+    if r is None:
+        return None
+    head = bytes((BINARY_MARK, BINARY_CODES[schema], VERSION)) + r
+    if schema in _HAS_NODE:
+        n = _name_bytes(fields["node"], True)
+        if n is None:
+            return None
+        head += n
+    values = []
+    for name, kind, lo, hi in _FAST[schema]:
+        v = fields[name]
+        c = v.__class__
+        if kind == "f":
+            if (c is not float and c is not int) or not lo <= v <= hi:
+                return None
+        elif kind == "i":
+            if c is not int or not lo <= v <= hi:
+                return None
+        elif kind == "b":
+            if c is not bool:
+                return None
+        else:  # the agent, sent as its index
+            if c is not str or v not in _AGENTS:
+                return None
+            v = _AGENTS.index(v)
+        values.append(v)
+    return head + _STRUCTS[schema].pack(*values)
+
+
+def _fast_unpack(data: bytes, schema: str, run: str | None) -> dict[str, Any] | None:
+    """The object of a binary message that passes every check at once, else None (see above)."""
+    if len(data) < 4 or data[1] != BINARY_CODES[schema] or data[2] != VERSION:
+        return None
+    at = 4 + data[3]
+    run_id = _name_of(data[4:at], False)
+    if run_id is None or (run is not None and run_id != run):
+        return None
+    obj: dict[str, Any] = {"schema": schema, "v": VERSION, "run": run_id}
+    if schema in _HAS_NODE:
+        if at >= len(data):
+            return None
+        end = at + 1 + data[at]
+        node = _name_of(data[at + 1:end], True)
+        if node is None:
+            return None
+        obj["node"] = node
+        at = end
+    st = _STRUCTS[schema]
+    if len(data) - at != st.size:
+        return None
+    values = st.unpack_from(data, at)
+    for v, lo, hi in zip(values, _FAST_LO[schema], _FAST_HI[schema], strict=True):
+        if not lo <= v <= hi:
+            return None
+    obj.update(zip(_NAMES[schema], values, strict=True))
+    if schema == "transition":
+        obj["agent"] = _AGENTS[obj["agent"]]
+    elif schema == "follower_state":
+        obj["learning"] = bool(obj["learning"])
+    return obj
+
+
 def pack(schema: str, run: str, **fields: Any) -> bytes:
     """Build, validate and encode one message in the binary encoding (module docstring);
     only the schemas of :data:`BINARY_LAYOUTS`."""
+    if schema in _FAST:
+        data = _fast_pack(schema, run, fields)
+        if data is not None:
+            return data
+    return _pack(schema, run, fields)
+
+
+def _pack(schema: str, run: str, fields: dict[str, Any]) -> bytes:
+    """:func:`pack` the general way: the object validated against its schema, then packed."""
     if schema not in BINARY_LAYOUTS:
         raise MessageError(f"schema {schema!r} has no binary encoding (it is sent as JSON)")
     obj = {"schema": schema, "v": VERSION, "run": run, **fields}
@@ -454,7 +591,11 @@ def decode(data: bytes | bytearray | memoryview, schema: str, run: str | None = 
     if data[0] == BINARY_MARK:
         if schema not in BINARY_LAYOUTS:
             raise MessageError(f"schema {schema!r} has no binary encoding, but the message is binary")
-        return validate(_unpack(bytes(data), schema, run), schema, run)
+        data = bytes(data)
+        obj = _fast_unpack(data, schema, run)
+        if obj is not None:
+            return obj
+        return validate(_unpack(data, schema, run), schema, run)
     try:
         obj = json.loads(bytes(data).decode("utf-8"), parse_constant=_reject_constant)
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:

@@ -333,3 +333,100 @@ def test_the_layout_table_in_the_documentation_matches_the_code():
         assert int(size) == struct.calcsize(fmt), (schema, size, struct.calcsize(fmt))
     codes = dict(re.findall(r"(\d) `(\w+)`", doc.split("schema code:", 1)[1].split("|", 1)[0]))
     assert {name: int(c) for c, name in codes.items()} == BINARY_CODES
+
+
+# --- the fast paths of the binary encoding agree with the general one ----------------------
+
+def _outcome(fn):
+    """What a codec call gives: ("ok", value, key order) or ("error", its words)."""
+    try:
+        out = fn()
+    except MessageError as exc:
+        return ("error", str(exc))
+    return ("ok", out, list(out) if isinstance(out, dict) else None)
+
+
+def _general_decode(data: bytes, schema: str, run: str | None):
+    """decode() without the fast path: JSON as decode() takes it, binary unpacked then validated."""
+    from shared.messages import _unpack, validate
+
+    if data[:1] != b"\xb1":
+        return decode(data, schema, run)
+    return validate(_unpack(data, schema, run), schema, run)
+
+
+field_values = (st.integers(-3, 6) | st.integers(2 ** 32 - 2, 2 ** 32 + 1) | st.floats() | st.booleans()
+                | st.sampled_from(["leader", "follower", "f0", "bad name", "é", ""]) | st.none())
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.sampled_from(sorted(BINARY_LAYOUTS)), st.sampled_from([RUN, "other", "bad run", None]), st.data())
+def test_fast_binary_decoding_accepts_exactly_what_the_general_path_accepts(schema, run, data):
+    """decode() takes a fast path for binary messages; it must give what the general path gives
+    (unpack, then validate against the schema): the same object in the same key order, or the
+    same error, on valid, mutated and truncated messages, with or without the receiver's run id."""
+    raw = bytearray(pack(schema, RUN, **VALID[schema]))
+    for _ in range(data.draw(st.integers(0, 4))):
+        i = data.draw(st.integers(0, len(raw) - 1))
+        raw[i] = data.draw(st.integers(0, 255))
+    if data.draw(st.booleans()):
+        raw = raw[:data.draw(st.integers(1, len(raw)))]
+    raw = bytes(raw)
+    assert _outcome(lambda: decode(raw, schema, run)) == _outcome(lambda: _general_decode(raw, schema, run))
+
+
+@pytest.mark.parametrize("schema", sorted(BINARY_LAYOUTS))
+def test_fast_binary_decoding_is_taken_and_rejects_each_bad_field(schema):
+    """The fast path really is taken for a valid message, and refuses (handing over to the
+    general path, which raises) a value just outside each field's bounds."""
+    import struct
+
+    from shared.messages import _FAST, _fast_unpack
+
+    good = pack(schema, RUN, **VALID[schema])
+    assert _fast_unpack(good, schema, RUN) == decode(good, schema, RUN) == _general_decode(good, schema, RUN)
+    code, has_node, fmt, names = DOC_LAYOUT[schema]
+    head = 4 + len(RUN) + (1 + len(VALID[schema]["node"]) if has_node else 0)
+    values = list(struct.unpack(fmt, good[head:]))
+    for i, (name, kind, lo, hi) in enumerate(_FAST[schema]):
+        outside = [math.nan, math.inf, -math.inf] if kind == "f" else []
+        if kind == "f" and lo > -1e300:
+            outside.append(lo - abs(lo) * 1e-9 - 1e-9)
+        if kind == "f" and hi < 1e300:
+            outside.append(hi + abs(hi) * 1e-9 + 1e-9)
+        if kind != "f" and hi < (2 ** 32 - 1 if fmt[1 + i] == "I" else 255):
+            outside.append(hi + 1)
+        for v in outside:
+            bad = good[:head] + struct.pack(fmt, *(values[:i] + [v] + values[i + 1:]))
+            assert _fast_unpack(bad, schema, RUN) is None, (name, v)
+            with pytest.raises(MessageError):
+                decode(bad, schema, RUN)
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.sampled_from(sorted(BINARY_LAYOUTS)), st.sampled_from([RUN, "bad run", "é"]), st.data())
+def test_fast_binary_packing_accepts_exactly_what_the_general_path_accepts(schema, run, data):
+    """pack() takes a fast path; with any field replaced, removed or added it must give the
+    general path's bytes or raise its error."""
+    from shared.messages import _pack
+
+    fields = dict(VALID[schema])
+    for _ in range(data.draw(st.integers(0, 3))):
+        key = data.draw(st.sampled_from(sorted(fields) + ["extra"]))
+        if data.draw(st.integers(0, 5)) == 0:
+            fields.pop(key, None)
+        else:
+            fields[key] = data.draw(field_values)
+    assert _outcome(lambda: pack(schema, run, **fields)) == _outcome(lambda: _pack(schema, run, fields))
+
+
+def test_fast_binary_packing_is_taken_for_valid_fields():
+    from shared.messages import _fast_pack, _pack
+
+    for schema in BINARY_LAYOUTS:
+        fast = _fast_pack(schema, RUN, dict(VALID[schema]))
+        assert fast is not None and fast == _pack(schema, RUN, dict(VALID[schema]))
+    # an integer where a number is expected is valid, and packs as the float
+    f = {**VALID["leader_state"], "x": 3}
+    assert _fast_pack("leader_state", RUN, f) == _pack("leader_state", RUN, f) == pack(
+        "leader_state", RUN, **{**f, "x": 3.0})

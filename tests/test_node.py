@@ -69,3 +69,30 @@ def test_an_exception_in_a_handler_stops_the_node_and_is_kept():
         assert calls == [0]  # a stopped node's handler is not called again
     finally:
         node.close()
+
+
+def test_heard_follows_the_subscribers_of_a_key_in_other_sessions():
+    """Node.heard is Zenoh's matching status: False while nobody subscribes to the key, True
+    once a subscriber of another session matches it, False again when it is undeclared."""
+    from shared.session import free_port
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    a = Node(argparse.Namespace(run=RUN, node="h1", zenoh_mode=None, zenoh_listen=ep, zenoh_connect=None,
+                                zenoh_config=None, faults=None, wire=None), "follower")
+    b = None
+    try:
+        key = a.keys.follower_state("f0")
+        assert not a.heard(key)
+        args = argparse.Namespace(run=RUN, node="h2", zenoh_mode=None, zenoh_listen="tcp/127.0.0.1:0",
+                                  zenoh_connect=ep, zenoh_config=None, faults=None, wire=None)
+        b = Node(args, "follower")
+        assert _wait(lambda: not a.heard(key), 0.5)  # b exists but does not subscribe
+        sub = b.subscribe(f"{b.keys.base}/follower/*/state", "follower_state")
+        assert _wait(lambda: a.heard(key)), "the subscriber of the other session was never seen"
+        assert not a.heard(a.keys.follower_transition("f0"))  # another key stays unheard
+        b.unsubscribe(sub)
+        assert _wait(lambda: not a.heard(key))
+    finally:
+        a.close()
+        if b is not None:
+            b.close()
