@@ -99,7 +99,7 @@ class Node:
         self.stop = threading.Event()
         self.error: BaseException | None = None
         """The exception that stopped a :meth:`subscribe` handler, if any."""
-        self.inbox: queue.Queue = queue.Queue()
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()  # get() with a timeout in C, no Python-level Condition
         self._subs: list = []
         self._pubs: dict[str, Any] = {}
         self._status_pub = self.session.declare_publisher(self.keys.status(self.name), **PUB_QOS)

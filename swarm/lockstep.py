@@ -146,12 +146,16 @@ class FollowerBatch:
         self.keys = self.tr._keys(ONLINE)
         cfg = self.tr.cfg
         start(self.ids, self.keys[0], cfg.steps, lx, ly, lpsi, *cfg.start_bounds, self.xs, self.ints)
+        # the arguments of tick() that do not change within the episode, looked up once (a follower
+        # node calls step() on every tick, on its receiving thread)
+        tr, m, co = self.tr, self.tr.model, self.tr.cost
+        t = tr.table
+        self._head = (self.qt, self.ids, self.keys[0], self.keys[1])
+        self._tail = (self.xs, self.ints, self.traces, t.disp, t.t_end, tr._end_roll, t.s0, t.inv_ds, t.eta0, m.g,
+                      m.speed_mean, m.speed_sd, tr._eta_mean, m.eta_sd, tr.bank.trajectories, co.b1, co.b2, co.beta,
+                      cfg.gamma, cfg.lam, cfg.epsilon, cfg.alpha_mode, cfg.alpha_static, cfg.rho, cfg.power,
+                      cfg.floor, cfg.exit_update, self.out_z, self.out_tr)
 
     def step(self, k: int, lx: float, ly: float, lpsi: float, lq: int, lc: int) -> int:
-        tr, cfg, m, co = self.tr, self.tr.cfg, self.tr.model, self.tr.cost
-        t = tr.table
-        return tick(self.qt, self.ids, self.keys[0], self.keys[1], k, cfg.steps, lx, ly, lpsi, lq, lc, self.xs,
-                    self.ints, self.traces, t.disp, t.t_end, tr._end_roll, t.s0, t.inv_ds,
-                    t.eta0, m.g, m.speed_mean, m.speed_sd, tr._eta_mean, m.eta_sd, tr.bank.trajectories, co.b1, co.b2,
-                    co.beta, cfg.gamma, cfg.lam, cfg.epsilon, cfg.alpha_mode, cfg.alpha_static, cfg.rho, cfg.power,
-                    cfg.floor, cfg.exit_update, self.out_z, self.out_tr)
+        """Tick k of the episode begun by :meth:`begin`, against the leader's (x, y, ψ, roll, command)."""
+        return tick(*self._head, k, self.tr.cfg.steps, lx, ly, lpsi, lq, lc, *self._tail)
