@@ -88,6 +88,20 @@ def _restart(p: Proc, env: dict[str, str], say) -> None:
     say(f"  {p.name} exited with code {code}: restarted ({p.restarts}), pid {p.popen.pid}")
 
 
+def restart_due(procs: list[Proc], ended: bool, limit: int) -> tuple[bool | None, list[Proc]]:
+    """What to restart now, as (leader, others). ``leader``: None while the leader runs, True to
+    restart it, False when its exit ends the run (a clean exit, the run's 'done' already sent, or
+    no restarts left). ``others``: the nodes that exited with an error and have restarts left, but
+    none once the run has ended (``ended``: the leader's 'done' went out, after which nodes exit
+    on purpose) or while the leader is down (it is restarted first)."""
+    leader = next(p for p in procs if p.role == "leader")
+    if leader.popen.poll() is not None:
+        return (leader.popen.returncode != 0 and not ended and leader.restarts < limit), []
+    if ended:
+        return None, []
+    return None, [p for p in procs if p is not leader and p.popen.poll() not in (None, 0) and p.restarts < limit]
+
+
 def _node_cmd(role: str, args: list[str]) -> list[str]:
     return [sys.executable, "-m", "swarm_cli.main", "node", role, *args]
 
@@ -222,9 +236,10 @@ def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say, env: 
         warned: set[str] = set()
         ended = False  # the leader's 'done' went out: the run is over and nothing is restarted
         while True:
-            if leader.popen.poll() is not None:
-                if leader.popen.returncode == 0 or ended or leader.restarts >= cfg.restart:
-                    break  # the run has ended (or its leader cannot be restarted)
+            lead_due, _ = restart_due(procs, ended, cfg.restart)
+            if lead_due is False:
+                break  # the run has ended (or its leader cannot be restarted)
+            if lead_due:
                 _restart(leader, env, say)
             time.sleep(0.2)
             while events:
@@ -239,12 +254,13 @@ def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say, env: 
                     say(f"  episode {m['episode'] + 1}/{cfg.episodes} done, {m['followers']} followers alive{g}")
             if ended or leader.popen.poll() is not None:
                 continue  # the run is ending (or its leader is to be restarted first)
+            _, due = restart_due(procs, ended, cfg.restart)
+            for p in due:
+                _restart(p, env, say)
             for p in procs:
-                if p is leader or p.popen.poll() in (None, 0):
+                if p is leader or p.popen.poll() in (None, 0) or p in due:
                     continue
-                if p.restarts < cfg.restart:
-                    _restart(p, env, say)
-                elif p.name not in warned:
+                if p.name not in warned:
                     warned.add(p.name)
                     say(f"  warning: {p.name} exited early (code {p.popen.returncode}); see {p.log}")
         # after the leader: the evaluator's last evaluation and the recorder's footer; the other

@@ -489,3 +489,39 @@ def test_swarm_up_restarts_crashed_nodes_and_the_run_completes(tmp_path):
     assert "restart 1" in logs and "resuming run" in logs
     assert (tmp_path / run / f"{run}.mcap").is_file() and (tmp_path / run / f"{run}.1.mcap").is_file()
     assert not list_segments(f"flocking-{run}") and not procs_of(run)
+
+
+class _FakePopen:
+    def __init__(self, code):
+        self.returncode = code
+
+    def poll(self):
+        return self.returncode
+
+
+def _procs(**codes):
+    from swarm_cli.swarm_up import Proc
+
+    return [Proc(role=name.split("-")[0], name=name, popen=_FakePopen(code), log=Path("/dev/null"))
+            for name, code in codes.items()]
+
+
+def test_restart_policy_restarts_crashes_during_the_run_and_nothing_after_done():
+    """swarm up's restart decisions (swarm_cli.swarm_up.restart_due): a crashed node is restarted
+    while the run lasts and it has restarts left; nothing is restarted once the leader's 'done'
+    went out, nor while the leader itself is down; the leader's own crash is restarted unless
+    the run has ended."""
+    from swarm_cli.swarm_up import restart_due
+
+    procs = _procs(leader=None, **{"follower-0": -9, "follower-1": None, "recorder": 0, "planner": 1})
+    lead, due = restart_due(procs, ended=False, limit=1)
+    assert lead is None and [p.name for p in due] == ["follower-0", "planner"]
+    assert restart_due(procs, ended=True, limit=1) == (None, [])          # after 'done': nothing
+    procs[1].restarts = 1
+    assert [p.name for p in restart_due(procs, ended=False, limit=1)[1]] == ["planner"]  # no restarts left
+    assert restart_due(procs, ended=False, limit=0) == (None, [])
+    crashed_leader = _procs(leader=-9, **{"follower-0": -9})
+    assert restart_due(crashed_leader, ended=False, limit=1) == (True, [])  # the leader first, alone
+    assert restart_due(crashed_leader, ended=True, limit=1) == (False, [])  # the run had ended
+    assert restart_due(crashed_leader, ended=False, limit=0) == (False, [])
+    assert restart_due(_procs(leader=0), ended=False, limit=3) == (False, [])  # a clean end of the run

@@ -71,6 +71,38 @@ def test_an_exception_in_a_handler_stops_the_node_and_is_kept():
         node.close()
 
 
+def test_a_handler_gets_messages_that_a_faulty_link_held_back_on_the_links_thread():
+    """Acks delayed 80 ms by a fault reach the handler later, in order, on the links' delivery
+    thread (under the links' lock), and still never through the inbox."""
+    args = argparse.Namespace(run=RUN, node="n3", zenoh_mode=None, zenoh_listen="tcp/127.0.0.1:0",
+                              zenoh_connect=None, zenoh_config=None, wire=None,
+                              faults='[[link]]\nlink = "follower->leader"\nlatency = 80\nunit = "ms"\n')
+    node = Node(args, "leader")
+    try:
+        got = []
+
+        def on_ack(m, k):
+            assert node.links.lock._is_owned()  # delivered under the links' lock
+            got.append((m["tick"], time.monotonic(), threading.current_thread().name))
+
+        node.subscribe(node.keys.acks, "ack", handler=on_ack)
+        pub = node.session.declare_publisher(node.keys.ack("f0"))
+        time.sleep(0.2)
+        sent = {}
+        for t in range(4):
+            sent[t] = time.monotonic()
+            pub.put(pack("ack", RUN, node="f0", episode=0, tick=t, followers=1, learning=1))
+        assert _wait(lambda: len(got) == 4), got
+        assert [t for t, _, _ in got] == [0, 1, 2, 3]
+        assert all(at - sent[t] >= 0.075 for t, at, _ in got), [(t, at - sent[t]) for t, at, _ in got]
+        assert {name for _, _, name in got} == {"links-n3"}
+        assert node.inbox.empty() and node.error is None
+        row = next(r for r in node.links.snapshot() if r["key"] == node.keys.ack("f0"))
+        assert row["offered"] == row["delivered"] == row["delayed"] == 4 and row["rule"]
+    finally:
+        node.close()
+
+
 def test_heard_follows_the_subscribers_of_a_key_in_other_sessions():
     """Node.heard is Zenoh's matching status: False while nobody subscribes to the key, True
     once a subscriber of another session matches it, False again when it is undeclared."""
@@ -86,7 +118,8 @@ def test_heard_follows_the_subscribers_of_a_key_in_other_sessions():
         args = argparse.Namespace(run=RUN, node="h2", zenoh_mode=None, zenoh_listen="tcp/127.0.0.1:0",
                                   zenoh_connect=ep, zenoh_config=None, faults=None, wire=None)
         b = Node(args, "follower")
-        assert _wait(lambda: not a.heard(key), 0.5)  # b exists but does not subscribe
+        time.sleep(0.5)
+        assert not a.heard(key)  # b exists but does not subscribe
         sub = b.subscribe(f"{b.keys.base}/follower/*/state", "follower_state")
         assert _wait(lambda: a.heard(key)), "the subscriber of the other session was never seen"
         assert not a.heard(a.keys.follower_transition("f0"))  # another key stays unheard
