@@ -173,6 +173,89 @@ def other_leaders(node: Node, wait: float = 0.0) -> list[str]:
         time.sleep(0.2)
 
 
+class TickPump:
+    """Lockstep ticks advanced by the thread that completes them (without --max-rate).
+
+    The thread that books the last awaited ack (the ack subscription's, past the link's faults)
+    publishes the next tick itself, so the tick's path has no hop to the main thread; the main
+    thread calls :meth:`pump` at least every 50 ms as well, which advances a tick whose deadline
+    has passed or whose awaited followers have all gone, and is woken once per episode, by
+    ("episode_flown", ...) in the inbox. One thread advances at a time: a thread that finds the
+    pump busy leaves a note (``pending``) that the busy one reads before it lets go, so no
+    completion is lost, and one that re-enters it (an ack released by a fault in ticks while a
+    tick is being published) returns at once, its completion handled by the loop it is in.
+    """
+
+    def __init__(self, node, lead_tick, acks: dict, acks_lock, awaited: dict, followers: set[str], steps: int,
+                 deadline: float, wait_followers: int):
+        self.node, self.publish, self.acks, self.acks_lock, self.awaited = node, lead_tick, acks, acks_lock, awaited
+        self.followers, self.steps, self.deadline, self.wait_followers = followers, steps, deadline, wait_followers
+        self.guard = threading.Lock()
+        self.pending = False
+        self.active = False
+        self.done = threading.Event()
+        self.e = self.k = 0
+        self.expected: set[str] = set()
+        self.t_deadline = 0.0
+        self.ticks = self.timeouts = 0
+
+    def fly(self, e: int, expected: set[str], handle) -> bool:
+        """Fly episode e (its tick 0 published here); True once its last tick is acknowledged (or
+        given up on), False if the node was stopped first. ``handle`` gets every other inbox item."""
+        self.done.clear()
+        with self.guard:
+            self.e, self.expected, self.active = e, expected, True
+            self._tick(0)
+        self.pump()
+        while not self.done.is_set() and not self.node.stop.is_set():
+            item = self.node.get(max(0.0, min(0.05, self.t_deadline - time.perf_counter())))
+            if item is not None and item[0] != "episode_flown":
+                handle(item)
+            self.pump()
+        self.active = False
+        return self.done.is_set()
+
+    def pump(self) -> None:
+        """Advance as far as the acks allow (any thread)."""
+        while True:
+            self.pending = True
+            if not self.guard.acquire(blocking=False):
+                return  # the thread that holds the pump reads `pending` before it lets go
+            try:
+                self.pending = False
+                self._advance()
+            finally:
+                self.guard.release()
+            if not self.pending:
+                return
+
+    def _tick(self, k: int) -> None:
+        self.k, self.t_deadline = k, time.perf_counter() + self.deadline
+        self.publish(self.e, k)
+        self.ticks += 1
+
+    def _advance(self) -> None:
+        while self.active and not self.done.is_set() and not self.node.stop.is_set():
+            key = (self.e, self.k)
+            waiting = self.expected & self.followers  # a follower that died meanwhile is no longer awaited
+            with self.acks_lock:
+                self.awaited["tick"], self.awaited["nodes"] = key, waiting
+                complete = bool(waiting) and waiting <= self.acks.get(key, set())
+            nobody = not waiting and (self.followers or self.wait_followers == 0)  # a joiner starts next episode
+            if not (complete or nobody):
+                if time.perf_counter() < self.t_deadline:
+                    return
+                self.timeouts += 1
+            with self.acks_lock:
+                self.acks.pop(key, None)
+                self.awaited["tick"] = None
+            if self.k == self.steps:
+                self.done.set()
+                self.node.inbox.put(("episode_flown", {"episode": self.e}, ""))
+                return
+            self._tick(self.k + 1)
+
+
 def run_from_args(args: argparse.Namespace) -> int:
     check_args(args)
     model = model_by_name(args.model)
@@ -218,8 +301,29 @@ def run_from_args(args: argparse.Namespace) -> int:
             got.add(m["node"])
             done = key == awaited["tick"] and awaited["nodes"] <= got
         if done:
-            node.inbox.put(("tick_acked", {"episode": key[0], "tick": key[1]}, ""))
+            if pump.active:
+                pump.pump()  # the next tick goes out from this thread
+            else:
+                node.inbox.put(("tick_acked", {"episode": key[0], "tick": key[1]}, ""))
 
+    flight: dict = {"lead": None}  # the leader's flight of the episode in progress
+
+    def publish_tick(e: int, k: int) -> None:
+        """Broadcast tick k of episode e: the leader's state and command, and its transition of
+        tick k − 1 (for the planner and the recorder, only while someone subscribes)."""
+        lead = flight["lead"]
+        row = lead[k]
+        node.put(node.keys.leader_state, "leader_state", episode=e, tick=k, x=float(row[0]), y=float(row[1]),
+                 psi=float(row[2]), roll=int(row[3]), command=int(row[4]), time=time.time())
+        if k > 0 and node.heard(node.keys.leader_transition):
+            prev = lead[k - 1]
+            node.put(node.keys.leader_transition, "transition", node=node.name, agent="leader", follower=0,
+                     episode=e, tick=k - 1, x=float(prev[0]), y=float(prev[1]), psi=float(prev[2]),
+                     roll=int(prev[3]), action=int(prev[4]), x2=float(row[0]), y2=float(row[1]),
+                     psi2=float(row[2]), end_roll=float(row[5]))
+
+    pump = TickPump(node, publish_tick, acks, acks_lock, awaited, followers, args.steps, args.deadline,
+                    args.wait_followers)
     gammas: set[int] = set()
     node.subscribe(node.keys.acks, "ack", handler=on_ack)
     evaluators = node.watch_alive("evaluator") if args.eval_barrier else set()
@@ -256,6 +360,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         node.get(0.05)
     ticks = timeouts = 0
     lockstep = args.clock == "lockstep"
+    pumped = lockstep and args.max_rate == 0  # ticks advanced by the thread that completes them (TickPump)
     plan_expected: set[str] = set()
     t0, cpu0 = time.perf_counter(), time.process_time()
     for e in range(first, args.episodes):
@@ -288,20 +393,18 @@ def run_from_args(args: argparse.Namespace) -> int:
         # the followers this episode waits for: those alive now (they get its first tick); a
         # follower that joins later waits for the next episode's first tick, so it is not awaited
         expected = set(followers)
+        flight["lead"] = lead
+        if pumped:
+            flown = pump.fly(e, expected, handle)
+            ticks, timeouts = pump.ticks, pump.timeouts
+            if not flown:
+                break  # stopped in the middle of an episode
         next_t = time.perf_counter()
-        for k in range(args.steps + 1):
+        for k in range(args.steps + 1) if not pumped else ():
             if node.stop.is_set():
                 break
-            row = lead[k]
             t_tick = time.perf_counter()
-            node.put(node.keys.leader_state, "leader_state", episode=e, tick=k, x=float(row[0]), y=float(row[1]),
-                     psi=float(row[2]), roll=int(row[3]), command=int(row[4]), time=time.time())
-            if k > 0 and node.heard(node.keys.leader_transition):  # for the planner and the recorder
-                prev = lead[k - 1]
-                node.put(node.keys.leader_transition, "transition", node=node.name, agent="leader", follower=0,
-                         episode=e, tick=k - 1, x=float(prev[0]), y=float(prev[1]), psi=float(prev[2]),
-                         roll=int(prev[3]), action=int(prev[4]), x2=float(row[0]), y2=float(row[1]),
-                         psi2=float(row[2]), end_roll=float(row[5]))
+            publish_tick(e, k)
             ticks += 1
             if not lockstep:
                 next_t += 1.0 / args.speed

@@ -383,6 +383,8 @@ class ReceivingLinks:
         self.tick = 0
         """Leader ticks seen so far: the time of links whose unit is ticks."""
         self._last_tick: tuple[int, int] | None = None
+        self._faulty = 0
+        """How many links have a rule (none: advance_tick has nothing to release)."""
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -399,6 +401,7 @@ class ReceivingLinks:
             link = FaultyLink(f"{self.relative(key)}@{self.node}", rule.faults if rule else LinkFaults(),
                               self.config.seed)
             rx = self._links[key] = _Rx(key, rule, link)
+            self._faulty += rule is not None
         return rx
 
     def manual(self, key: str) -> FaultyLink:
@@ -462,6 +465,8 @@ class ReceivingLinks:
                 return False
             self._last_tick = (episode, tick)
             self.tick += 1
+            if not self._faulty:
+                return True
             for rx in self._links.values():
                 if rx.rule is not None and not rx.manual and rx.link.faults.unit == "ticks" and rx.link.pending:
                     self._release(rx, float(self.tick))

@@ -570,7 +570,8 @@ def _unpack(data: bytes, schema: str, run: str | None) -> dict[str, Any]:
 def encode_wire(wire: str, schema: str, run: str, **fields: Any) -> bytes:
     """:func:`pack` for ``wire`` "binary" and a schema that has a binary layout, else :func:`encode`."""
     if wire == "binary" and schema in BINARY_LAYOUTS:
-        return pack(schema, run, **fields)
+        data = _fast_pack(schema, run, fields)  # what pack() does, without passing the fields on again
+        return data if data is not None else _pack(schema, run, fields)
     return encode(schema, run, **fields)
 
 

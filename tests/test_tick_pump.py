@@ -1,0 +1,119 @@
+"""nodes.leader.TickPump: lockstep ticks advanced by the thread that completes them."""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+
+from nodes.leader import TickPump
+
+STEPS = 6
+
+
+class _Node:
+    def __init__(self):
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.stop = threading.Event()
+
+    def get(self, timeout):
+        try:
+            return self.inbox.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+
+class _Swarm:
+    """A pump, the acks it waits for, and followers that answer each published tick on threads
+    of their own (``answer``: the followers that answer; ``inline``: one answers inside publish,
+    as an ack released by a fault in ticks does inside the leader's put)."""
+
+    def __init__(self, followers=("f0", "f1"), deadline=2.0, answer=None, inline=None):
+        self.node = _Node()
+        self.acks: dict = {}
+        self.lock = threading.Lock()
+        self.awaited: dict = {"tick": None, "nodes": set()}
+        self.followers = set(followers)
+        self.answer = set(followers) if answer is None else set(answer)
+        self.inline = inline
+        self.published: list[tuple[int, int]] = []
+        self.threads: set[int] = set()
+        self.pump = TickPump(self.node, self.publish, self.acks, self.lock, self.awaited, self.followers, STEPS,
+                             deadline, 0)
+
+    def ack(self, name, e, k):
+        key = (e, k)
+        with self.lock:
+            got = self.acks.setdefault(key, set())
+            got.add(name)
+            done = key == self.awaited["tick"] and self.awaited["nodes"] <= got
+        if done:
+            self.pump.pump()
+
+    def publish(self, e, k):
+        self.published.append((e, k))
+        self.threads.add(threading.get_ident())
+        for name in sorted(self.answer):
+            if name == self.inline:
+                self.ack(name, e, k)
+            else:
+                threading.Thread(target=self.later, args=(name, e, k)).start()
+
+    def later(self, name, e, k):
+        time.sleep(0.005)  # a network's round trip: the publishing thread has let go of the pump
+        self.ack(name, e, k)
+
+
+def test_every_tick_is_published_once_in_order():
+    sw = _Swarm()
+    for e in range(3):
+        assert sw.pump.fly(e, set(sw.followers), handle=lambda item: None)
+    assert sw.published == [(e, k) for e in range(3) for k in range(STEPS + 1)]
+    assert sw.pump.ticks == 3 * (STEPS + 1) and sw.pump.timeouts == 0
+    assert sw.acks == {}  # every tick's acks were dropped once it was done
+
+
+def test_the_acking_threads_advance_the_ticks_while_the_main_thread_sleeps():
+    """With the main thread's inbox wait taking a whole second each time, the episode still ends
+    within about one such wait: its ticks went out from the threads that completed them."""
+    sw = _Swarm()
+    slow = sw.node.get
+
+    def get(timeout):
+        time.sleep(1.0)
+        return slow(0.0)
+
+    sw.node.get = get
+    t = time.perf_counter()
+    assert sw.pump.fly(0, set(sw.followers), handle=lambda item: None)
+    assert time.perf_counter() - t < 2.5  # the main thread would have needed STEPS + 1 waits
+    assert sw.published == [(0, k) for k in range(STEPS + 1)] and sw.pump.timeouts == 0
+    assert sw.threads - {threading.get_ident()}
+
+
+def test_an_ack_released_inside_publish_advances_without_recursion_or_deadlock():
+    sw = _Swarm(inline="f0")
+    assert sw.pump.fly(0, set(sw.followers), handle=lambda item: None)
+    assert sw.published == [(0, k) for k in range(STEPS + 1)] and sw.pump.timeouts == 0
+
+
+def test_a_silent_follower_costs_the_deadline_and_one_that_leaves_costs_nothing():
+    sw = _Swarm(deadline=0.05, answer={"f0"})
+    t = time.perf_counter()
+    assert sw.pump.fly(0, set(sw.followers), handle=lambda item: None)
+    assert sw.pump.timeouts == STEPS + 1 and time.perf_counter() - t >= 0.05 * (STEPS + 1)
+    sw.followers.discard("f1")  # its liveliness token went: no longer awaited
+    t = time.perf_counter()
+    assert sw.pump.fly(1, {"f0", "f1"}, handle=lambda item: None)
+    assert sw.pump.timeouts == STEPS + 1 and time.perf_counter() - t < 0.05 * (STEPS + 1)
+    assert sw.published[-(STEPS + 1):] == [(1, k) for k in range(STEPS + 1)]
+
+
+def test_other_inbox_items_are_handled_and_a_stop_ends_the_episode_early():
+    sw = _Swarm(answer=set(), deadline=30.0)  # nobody answers: the pump waits at tick 0
+    handled = []
+    sw.node.inbox.put(("gamma", {"episode": 0}, ""))
+    threading.Timer(0.3, sw.node.stop.set).start()
+    assert not sw.pump.fly(0, set(sw.followers), handle=handled.append)
+    assert handled == [("gamma", {"episode": 0}, "")] and sw.published == [(0, 0)]
+    assert not sw.pump.active
