@@ -5,7 +5,8 @@
   Zenoh callbacks, and waits for all 5 pongs (no decoding, no work, no main-thread hop): the
   most a lockstep tick with 5 follower processes could reach with this stack on this machine;
 - the lockstep tick rate of `swarm up` with 5 follower processes (no evaluator, no
-  recorder, no planner), beside those floors;
+  recorder, no planner), beside those floors: three swarms one after the other (the load of
+  this shared machine changes from minute to minute), their median against the target;
 - the planner node's throughput (TD updates per second) against the in-process planner's,
   like for like: the swarm with --plan-barrier (the planner plans while on-line flight
   waits, as Algorithm 2 does in process) against the in-process trainer flying the same
@@ -132,6 +133,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=40)
     ap.add_argument("--planner-agents", type=int, default=2_000_000)
     ap.add_argument("--planner-episodes", type=int, default=6)
+    ap.add_argument("--lockstep-runs", type=int, default=3, help="lockstep swarms flown one after the other")
     a = ap.parse_args()
     out = tempfile.mkdtemp(prefix="bench-swarm-")
     res: dict = {}
@@ -147,22 +149,28 @@ def main() -> None:
           f"({fan['complete']}/{fan['rounds']} complete); CPU per round: pinger {fc['pinger'] * 1e6:.0f} µs, "
           f"each echo {fc['echo_mean'] * 1e6:.0f} µs, all {fc['all'] * 1e3:.2f} ms")
 
-    s, _ = swarm(["--episodes", str(a.episodes), "--followers", "5", "--planner-agents", "0", "--no-recorder",
-                  "--no-evaluator"], f"bl{os.getpid()}", out)
-    lead = s["leader"]
-    res["lockstep"] = {"ticks_per_s": lead["ticks_per_s"], "ticks": lead["ticks"], "timeouts": lead["tick_timeouts"],
-                       "ratio_to_rtt_floor": lead["ticks_per_s"] / rtt["floor_ticks_per_s"],
-                       "ratio_to_fan_out_floor": lead["ticks_per_s"] / fan["rounds_per_s"]}
-    fol = [v for k, v in s["node_summaries"].items() if k.startswith("follower")]
-    cpu = {"leader": lead["cpu_seconds"] / lead["ticks"],
-           "follower_mean": sum(f["cpu_seconds"] / max(1, f["ticks"]) for f in fol) / len(fol)}
-    cpu["all"] = cpu["leader"] + len(fol) * cpu["follower_mean"]
-    res["lockstep"]["cpu_s_per_tick"] = cpu
-    print(f"lockstep, 5 follower processes: {lead['ticks_per_s']:.0f} ticks/s over {lead['ticks']} ticks "
-          f"({res['lockstep']['ratio_to_rtt_floor']:.2f} of the round-trip floor, "
-          f"{res['lockstep']['ratio_to_fan_out_floor']:.2f} of the fan-out floor); target >= 1000")
-    print(f"  CPU per tick: leader {cpu['leader'] * 1e6:.0f} µs, each follower {cpu['follower_mean'] * 1e6:.0f} µs, "
-          f"all {cpu['all'] * 1e3:.2f} ms (at 1000 ticks/s two cores allow at most 2 ms)")
+    runs = []
+    for i in range(a.lockstep_runs):  # one swarm after the other: the machine's load changes from run to run
+        s, _ = swarm(["--episodes", str(a.episodes), "--followers", "5", "--planner-agents", "0", "--no-recorder",
+                      "--no-evaluator"], f"bl{os.getpid()}x{i}", out)
+        lead = s["leader"]
+        fol = [v for k, v in s["node_summaries"].items() if k.startswith("follower")]
+        cpu = {"leader": lead["cpu_seconds"] / lead["ticks"],
+               "follower_mean": sum(f["cpu_seconds"] / max(1, f["ticks"]) for f in fol) / len(fol)}
+        cpu["all"] = cpu["leader"] + len(fol) * cpu["follower_mean"]
+        runs.append({"ticks_per_s": lead["ticks_per_s"], "ticks": lead["ticks"], "timeouts": lead["tick_timeouts"],
+                     "cpu_s_per_tick": cpu})
+        print(f"lockstep run {i + 1}, 5 follower processes: {lead['ticks_per_s']:.0f} ticks/s over {lead['ticks']} "
+              f"ticks; CPU per tick: leader {cpu['leader'] * 1e6:.0f} µs, each follower "
+              f"{cpu['follower_mean'] * 1e6:.0f} µs, all {cpu['all'] * 1e3:.2f} ms", flush=True)
+    med = statistics.median(r["ticks_per_s"] for r in runs)
+    res["lockstep"] = {"runs": runs, "median_ticks_per_s": med, "ratio_to_rtt_floor": med / rtt["floor_ticks_per_s"],
+                       "ratio_to_fan_out_floor": med / fan["rounds_per_s"]}
+    print(f"lockstep, 5 follower processes: median {med:.0f} ticks/s over {len(runs)} runs "
+          f"({min(r['ticks_per_s'] for r in runs):.0f}-{max(r['ticks_per_s'] for r in runs):.0f}; "
+          f"{res['lockstep']['ratio_to_rtt_floor']:.2f} of the round-trip floor, "
+          f"{res['lockstep']['ratio_to_fan_out_floor']:.2f} of the fan-out floor); target >= 1000 "
+          "(at 1000 ticks/s two cores allow at most 2 ms of CPU per tick)")
 
     # planner throughput, like for like: the same episodes, settings and seed in process and in
     # the swarm with --plan-barrier (planning while on-line flight waits, as Algorithm 2 does)
