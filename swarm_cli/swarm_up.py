@@ -88,6 +88,23 @@ def _restart(p: Proc, env: dict[str, str], say) -> None:
     say(f"  {p.name} exited with code {code}: restarted ({p.restarts}), pid {p.popen.pid}")
 
 
+RESTART_LEADER_GRACE = 60.0
+"""With --restart, how long nodes whose clock link is faulted wait for a leader that has gone
+before they stop [s] (``FLOCK_LEADER_GRACE``; 3 s otherwise): a restarted leader needs several
+seconds to come back, and without this they would all have stopped by then."""
+
+
+def node_env(cfg: UpConfig, environ) -> dict[str, str]:
+    """The environment of every node: the launcher's, unbuffered output, the wire of --wire and,
+    with --restart, a leader grace long enough for a restarted leader (a value the user set wins)."""
+    env = {**environ, "PYTHONUNBUFFERED": "1"}
+    if cfg.wire:
+        env["FLOCK_WIRE"] = cfg.wire
+    if cfg.restart > 0 and "FLOCK_LEADER_GRACE" not in environ:
+        env["FLOCK_LEADER_GRACE"] = f"{RESTART_LEADER_GRACE:g}"
+    return env
+
+
 def restart_due(procs: list[Proc], ended: bool, limit: int) -> tuple[bool | None, list[Proc]]:
     """What to restart now, as (leader, others). ``leader``: None while the leader runs, True to
     restart it, False when its exit ends the run (a clean exit, the run's 'done' already sent, or
@@ -168,7 +185,7 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
                                "out": str(out)}
     t0 = time.perf_counter()
     stopped_by_user = False
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", **({"FLOCK_WIRE": cfg.wire} if cfg.wire else {})}
+    env = node_env(cfg, os.environ)
     try:
         # the leader listens; start it first so the others have an endpoint to connect to
         for role, name, args in [("leader", "leader", leader_args), *specs]:

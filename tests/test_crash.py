@@ -525,3 +525,15 @@ def test_restart_policy_restarts_crashes_during_the_run_and_nothing_after_done()
     assert restart_due(crashed_leader, ended=True, limit=1) == (False, [])  # the run had ended
     assert restart_due(crashed_leader, ended=False, limit=0) == (False, [])
     assert restart_due(_procs(leader=0), ended=False, limit=3) == (False, [])  # a clean end of the run
+
+
+def test_swarm_up_gives_its_nodes_time_for_a_restarted_leader():
+    """With --restart, nodes whose clock link is faulted must not give up on the leader in the
+    3 s of FLOCK_LEADER_GRACE's default, or a restarted leader finds them gone."""
+    from swarm_cli.swarm_up import RESTART_LEADER_GRACE, UpConfig, node_env
+
+    assert "FLOCK_LEADER_GRACE" not in node_env(UpConfig(), {})
+    assert float(node_env(UpConfig(restart=1), {})["FLOCK_LEADER_GRACE"]) == RESTART_LEADER_GRACE >= 30
+    assert node_env(UpConfig(restart=1), {"FLOCK_LEADER_GRACE": "7"})["FLOCK_LEADER_GRACE"] == "7"
+    env = node_env(UpConfig(wire="json"), {"PATH": "/bin"})
+    assert env["FLOCK_WIRE"] == "json" and env["PATH"] == "/bin" and env["PYTHONUNBUFFERED"] == "1"
