@@ -75,7 +75,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     state_key = node.keys.follower_state(node.name)
     trans_key = node.keys.follower_transition(node.name)
     ack_key = node.keys.ack(node.name)
-    st = {"newest": None, "updates": 0, "ticks": 0, "cpu0": None, "heard": None}
+    st = {"newest": None, "updates": 0, "ticks": 0, "cpu0": None}
     busy = threading.Lock()
 
     def on_tick(msg: dict, _key: str) -> None:
@@ -104,8 +104,6 @@ def run_from_args(args: argparse.Namespace) -> int:
                     for m in link.due(now):
                         if m["episode"] == e and m["tick"] > st["newest"]["tick"]:
                             st["newest"] = m
-                    for c, v in link.counters.items():
-                        node.counters[f"link_{c}"] = v
             newest = st["newest"]
             est, stale = believe(newest, k, args.staleness, rows, model.g, model.speed_mean)
             node.counters["staleness_sum"] += stale
@@ -116,11 +114,8 @@ def run_from_args(args: argparse.Namespace) -> int:
             node.put(ack_key, "ack", node=node.name, episode=e, tick=k, followers=args.count,
                      learning=int(np.count_nonzero(batch.ints[:, 1])))
             # the samples only if someone listens (recorder, planner, a plain subscriber): building and
-            # validating them is a third of a tick's Python, and Zenoh would route them nowhere. Asked
-            # at each episode's first tick: a subscriber that appears mid-episode gets the next one's.
-            if k == 0 or st["heard"] is None:
-                st["heard"] = (node.heard(state_key), node.heard(trans_key))
-            send_state, send_tr = st["heard"]
+            # validating them is a third of a tick's Python, and Zenoh would route them nowhere
+            send_state, send_tr = node.heard(state_key), node.heard(trans_key)
             for j, fid in enumerate(batch.ids):
                 z = batch.out_z[j]
                 if send_state and not math.isnan(z[0]):

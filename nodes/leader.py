@@ -212,7 +212,8 @@ class TickPump:
             if item is not None and item[0] != "episode_flown":
                 handle(item)
             self.pump()
-        self.active = False
+        with self.guard:  # a tick being published by another thread goes out first; none after it
+            self.active = False
         return self.done.is_set()
 
     def pump(self) -> None:

@@ -412,7 +412,7 @@ _NODE_RX = re.compile(NODE_PATTERN.strip("^$"))
 def _name_bytes(name: str, node: bool) -> bytes | None:
     """The length-prefixed ASCII bytes of a valid run id (node=False) or node name, else None."""
     rx = _NODE_RX if node else _RUN_RX
-    if name.__class__ is not str or not name.isascii() or not rx.fullmatch(name):
+    if not name.isascii() or not rx.fullmatch(name):
         return None
     return bytes((len(name),)) + name.encode("ascii")
 
@@ -428,14 +428,15 @@ def _name_of(raw: bytes, node: bool) -> str | None:
 
 def _fast_pack(schema: str, run: str, fields: dict[str, Any]) -> bytes | None:
     """The bytes of a message that passes every check at once, else None (see above)."""
-    if fields.keys() != _FAST_KEYS[schema]:
+    if fields.keys() != _FAST_KEYS[schema] or run.__class__ is not str:
         return None
-    r = _name_bytes(run, False)
+    r = _name_bytes(run, False)  # (cached: only strings, which are hashable, reach it)
     if r is None:
         return None
     head = bytes((BINARY_MARK, BINARY_CODES[schema], VERSION)) + r
     if schema in _HAS_NODE:
-        n = _name_bytes(fields["node"], True)
+        node = fields["node"]
+        n = _name_bytes(node, True) if node.__class__ is str else None
         if n is None:
             return None
         head += n

@@ -105,18 +105,20 @@ def node_env(cfg: UpConfig, environ) -> dict[str, str]:
     return env
 
 
-def restart_due(procs: list[Proc], ended: bool, limit: int) -> tuple[bool | None, list[Proc]]:
-    """What to restart now, as (leader, others). ``leader``: None while the leader runs, True to
-    restart it, False when its exit ends the run (a clean exit, the run's 'done' already sent, or
-    no restarts left). ``others``: the nodes that exited with an error and have restarts left, but
-    none once the run has ended (``ended``: the leader's 'done' went out, after which nodes exit
-    on purpose) or while the leader is down (it is restarted first)."""
+def restart_due(procs: list[Proc], ended: bool, limit: int) -> tuple[bool | None, list[Proc], list[Proc]]:
+    """What to restart now, as (leader, others, exhausted), from one poll of every node.
+    ``leader``: None while the leader runs, True to restart it, False when its exit ends the run
+    (a clean exit, the run's 'done' already sent, or no restarts left). ``others``: the nodes that
+    exited with an error and have restarts left; ``exhausted``: those that have none left. Both
+    are empty once the run has ended (``ended``: the leader's 'done' went out, after which nodes
+    exit on purpose) or while the leader is down (it is restarted first)."""
     leader = next(p for p in procs if p.role == "leader")
     if leader.popen.poll() is not None:
-        return (leader.popen.returncode != 0 and not ended and leader.restarts < limit), []
+        return (leader.popen.returncode != 0 and not ended and leader.restarts < limit), [], []
     if ended:
-        return None, []
-    return None, [p for p in procs if p is not leader and p.popen.poll() not in (None, 0) and p.restarts < limit]
+        return None, [], []
+    crashed = [p for p in procs if p is not leader and p.popen.poll() not in (None, 0)]
+    return None, [p for p in crashed if p.restarts < limit], [p for p in crashed if p.restarts >= limit]
 
 
 def _node_cmd(role: str, args: list[str]) -> list[str]:
@@ -253,7 +255,7 @@ def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say, env: 
         warned: set[str] = set()
         ended = False  # the leader's 'done' went out: the run is over and nothing is restarted
         while True:
-            lead_due, _ = restart_due(procs, ended, cfg.restart)
+            lead_due, _, _ = restart_due(procs, ended, cfg.restart)
             if lead_due is False:
                 break  # the run has ended (or its leader cannot be restarted)
             if lead_due:
@@ -271,12 +273,10 @@ def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say, env: 
                     say(f"  episode {m['episode'] + 1}/{cfg.episodes} done, {m['followers']} followers alive{g}")
             if ended or leader.popen.poll() is not None:
                 continue  # the run is ending (or its leader is to be restarted first)
-            _, due = restart_due(procs, ended, cfg.restart)
+            _, due, exhausted = restart_due(procs, ended, cfg.restart)
             for p in due:
                 _restart(p, env, say)
-            for p in procs:
-                if p is leader or p.popen.poll() in (None, 0) or p in due:
-                    continue
+            for p in exhausted:
                 if p.name not in warned:
                     warned.add(p.name)
                     say(f"  warning: {p.name} exited early (code {p.popen.returncode}); see {p.log}")

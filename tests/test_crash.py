@@ -513,18 +513,21 @@ def test_restart_policy_restarts_crashes_during_the_run_and_nothing_after_done()
     the run has ended."""
     from swarm_cli.swarm_up import restart_due
 
+    names = lambda ps: [p.name for p in ps]  # noqa: E731
     procs = _procs(leader=None, **{"follower-0": -9, "follower-1": None, "recorder": 0, "planner": 1})
-    lead, due = restart_due(procs, ended=False, limit=1)
-    assert lead is None and [p.name for p in due] == ["follower-0", "planner"]
-    assert restart_due(procs, ended=True, limit=1) == (None, [])          # after 'done': nothing
+    lead, due, exhausted = restart_due(procs, ended=False, limit=1)
+    assert lead is None and names(due) == ["follower-0", "planner"] and exhausted == []
+    assert restart_due(procs, ended=True, limit=1) == (None, [], [])          # after 'done': nothing
     procs[1].restarts = 1
-    assert [p.name for p in restart_due(procs, ended=False, limit=1)[1]] == ["planner"]  # no restarts left
-    assert restart_due(procs, ended=False, limit=0) == (None, [])
+    _, due, exhausted = restart_due(procs, ended=False, limit=1)
+    assert names(due) == ["planner"] and names(exhausted) == ["follower-0"]  # no restarts left: warned
+    _, due, exhausted = restart_due(procs, ended=False, limit=0)
+    assert due == [] and names(exhausted) == ["follower-0", "planner"]
     crashed_leader = _procs(leader=-9, **{"follower-0": -9})
-    assert restart_due(crashed_leader, ended=False, limit=1) == (True, [])  # the leader first, alone
-    assert restart_due(crashed_leader, ended=True, limit=1) == (False, [])  # the run had ended
-    assert restart_due(crashed_leader, ended=False, limit=0) == (False, [])
-    assert restart_due(_procs(leader=0), ended=False, limit=3) == (False, [])  # a clean end of the run
+    assert restart_due(crashed_leader, ended=False, limit=1) == (True, [], [])  # the leader first, alone
+    assert restart_due(crashed_leader, ended=True, limit=1) == (False, [], [])  # the run had ended
+    assert restart_due(crashed_leader, ended=False, limit=0) == (False, [], [])
+    assert restart_due(_procs(leader=0), ended=False, limit=3) == (False, [], [])  # a clean end of the run
 
 
 def test_swarm_up_gives_its_nodes_time_for_a_restarted_leader():

@@ -356,7 +356,8 @@ def _general_decode(data: bytes, schema: str, run: str | None):
 
 
 field_values = (st.integers(-3, 6) | st.integers(2 ** 32 - 2, 2 ** 32 + 1) | st.floats() | st.booleans()
-                | st.sampled_from(["leader", "follower", "f0", "bad name", "é", ""]) | st.none())
+                | st.sampled_from(["leader", "follower", "f0", "bad name", "é", ""]) | st.none()
+                | st.sampled_from([["f0"], {"f0": 1}, bytearray(b"f0"), b"f0"]))  # unhashable and bytes names too
 
 
 @settings(max_examples=500, deadline=None)
@@ -404,7 +405,7 @@ def test_fast_binary_decoding_is_taken_and_rejects_each_bad_field(schema):
 
 
 @settings(max_examples=500, deadline=None)
-@given(st.sampled_from(sorted(BINARY_LAYOUTS)), st.sampled_from([RUN, "bad run", "é"]), st.data())
+@given(st.sampled_from(sorted(BINARY_LAYOUTS)), st.sampled_from([RUN, "bad run", "é", ["r1"], b"r1"]), st.data())
 def test_fast_binary_packing_accepts_exactly_what_the_general_path_accepts(schema, run, data):
     """pack() takes a fast path; with any field replaced, removed or added it must give the
     general path's bytes or raise its error."""
