@@ -296,7 +296,7 @@ class Node:
         self.status("stopped")
         if self.token is not None:
             self.token.undeclare()
-        self.session.close()
-        if summary is not None:
+        if summary is not None:  # before the session closes: a close that hangs must not take the summary
             extra = {"stopped_leader_gone": True} if self.counters.get("stopped_leader_gone") else {}
             print(json.dumps({**summary, **extra, "links": self.links.snapshot()}), flush=True)
+        self.session.close()
