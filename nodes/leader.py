@@ -216,6 +216,21 @@ class TickPump:
             self.active = False
         return self.done.is_set()
 
+    def book(self, m: dict) -> None:
+        """An ack, on the thread that receives it: booked, and once the awaited tick is complete the
+        next tick goes out from this thread (:meth:`pump`), or, when the main thread paces the ticks
+        (``--max-rate``, the real-time clock), the main thread is woken, once per tick."""
+        key = (m["episode"], m["tick"])
+        with self.acks_lock:
+            got = self.acks.setdefault(key, set())
+            got.add(m["node"])
+            done = key == self.awaited["tick"] and self.awaited["nodes"] <= got
+        if done:
+            if self.active:
+                self.pump()
+            else:
+                self.node.inbox.put(("tick_acked", {"episode": key[0], "tick": key[1]}, ""))
+
     def pump(self) -> None:
         """Advance as far as the acks allow (any thread)."""
         while True:
@@ -288,24 +303,10 @@ def run_from_args(args: argparse.Namespace) -> int:
     followers = node.watch_alive("follower")
     others = {r: node.watch_alive(r) for r in filter(None, args.wait_nodes.split(","))}
     acks: dict[tuple[int, int], set[str]] = {}
-    # on_ack runs under the links' lock, on Zenoh's thread or (acks held back by a fault in ticks)
-    # on this thread inside node.put: never call node.put while holding acks_lock
+    # acks are booked (TickPump.book) under the links' lock, on Zenoh's thread or (acks held back by a fault
+    # in ticks) inside node.put: never call node.put while holding acks_lock
     acks_lock = threading.Lock()
     awaited: dict = {"tick": None, "nodes": set()}  # the tick the main thread waits for, and from whom
-
-    def on_ack(m: dict, _key: str) -> None:
-        """Book an ack on the thread that receives it; wake the main thread only once the awaited
-        tick is complete (one wake per tick rather than one per follower node)."""
-        key = (m["episode"], m["tick"])
-        with acks_lock:
-            got = acks.setdefault(key, set())
-            got.add(m["node"])
-            done = key == awaited["tick"] and awaited["nodes"] <= got
-        if done:
-            if pump.active:
-                pump.pump()  # the next tick goes out from this thread
-            else:
-                node.inbox.put(("tick_acked", {"episode": key[0], "tick": key[1]}, ""))
 
     flight: dict = {"lead": None}  # the leader's flight of the episode in progress
 
@@ -326,7 +327,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     pump = TickPump(node, publish_tick, acks, acks_lock, awaited, followers, args.steps, args.deadline,
                     args.wait_followers)
     gammas: set[int] = set()
-    node.subscribe(node.keys.acks, "ack", handler=on_ack)
+    node.subscribe(node.keys.acks, "ack", handler=lambda m, _key: pump.book(m))
     evaluators = node.watch_alive("evaluator") if args.eval_barrier else set()
     if args.eval_barrier:
         node.subscribe(node.keys.gamma, "gamma")

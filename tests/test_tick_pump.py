@@ -1,4 +1,5 @@
-"""nodes.leader.TickPump: lockstep ticks advanced by the thread that completes them."""
+"""nodes.leader.TickPump: lockstep ticks advanced by the thread that completes them, fed by
+TickPump.book as the leader's ack handler feeds it."""
 
 from __future__ import annotations
 
@@ -42,13 +43,7 @@ class _Swarm:
                              deadline, 0)
 
     def ack(self, name, e, k):
-        key = (e, k)
-        with self.lock:
-            got = self.acks.setdefault(key, set())
-            got.add(name)
-            done = key == self.awaited["tick"] and self.awaited["nodes"] <= got
-        if done:
-            self.pump.pump()
+        self.pump.book({"node": name, "episode": e, "tick": k})  # what the leader's ack handler does
 
     def publish(self, e, k):
         self.published.append((e, k))
@@ -107,6 +102,19 @@ def test_a_silent_follower_costs_the_deadline_and_one_that_leaves_costs_nothing(
     assert sw.pump.fly(1, {"f0", "f1"}, handle=lambda item: None)
     assert sw.pump.timeouts == STEPS + 1 and time.perf_counter() - t < 0.05 * (STEPS + 1)
     assert sw.published[-(STEPS + 1):] == [(1, k) for k in range(STEPS + 1)]
+
+
+def test_a_completed_tick_wakes_the_main_thread_once_when_it_paces_the_ticks():
+    """With --max-rate or the real-time clock the pump is not flying: book() puts one
+    ("tick_acked", ...) in the inbox when the awaited tick is complete, and nothing before."""
+    sw = _Swarm()
+    sw.awaited["tick"], sw.awaited["nodes"] = (0, 3), {"f0", "f1"}
+    sw.pump.book({"node": "f0", "episode": 0, "tick": 3})
+    sw.pump.book({"node": "f1", "episode": 0, "tick": 2})  # an old tick: booked, wakes nobody
+    assert sw.node.inbox.empty()
+    sw.pump.book({"node": "f1", "episode": 0, "tick": 3})
+    assert sw.node.inbox.get_nowait() == ("tick_acked", {"episode": 0, "tick": 3}, "") and sw.node.inbox.empty()
+    assert sw.published == []
 
 
 def test_other_inbox_items_are_handled_and_a_stop_ends_the_episode_early():
