@@ -137,7 +137,9 @@ class Node:
     def heard(self, key: str) -> bool:
         """Whether a subscriber anywhere matches ``key`` now (Zenoh's matching status, the routing
         table that :meth:`put` itself goes by): a message nobody would receive need not be built.
-        About 0.3 µs; the nodes ask it once per tick for their high-rate streams."""
+        About 0.3 µs; the nodes ask it once per tick for their high-rate streams. Declare the
+        publisher (:meth:`publisher`) before the run: a publisher declared a moment ago may not
+        have heard yet of subscribers that a put would already reach."""
         return bool(self.publisher(key).matching_status.matching)
 
     def put(self, key: str, schema: str, **fields: Any) -> None:
@@ -283,6 +285,19 @@ class Node:
             return self.inbox.get(timeout=timeout)
         except queue.Empty:
             return None
+
+    def drain(self, quiet: float = 0.3, limit: float = 3.0):
+        """Yield what still reaches the inbox until nothing has come for ``quiet`` seconds (or
+        ``limit`` have passed): for a node that ends on the clock's 'done', the messages sent before
+        it on other keys, which Zenoh hands to other callback threads and so in no fixed order with
+        the clock, and those a link in milliseconds still holds."""
+        t_end = time.monotonic() + limit
+        last = time.monotonic()
+        while time.monotonic() < t_end and time.monotonic() - last < quiet:
+            item = self.get(min(0.05, quiet))
+            if item is not None:
+                last = time.monotonic()
+                yield item
 
     def close(self, summary: dict[str, Any] | None = None) -> None:
         for s in self._subs:

@@ -136,6 +136,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     batch.warm_up()  # compile before the leader counts on this node's acks
     ticks_sub = node.subscribe(node.keys.leader_state, "leader_state", faults=False, handler=on_tick)
     node.subscribe(node.keys.clock, "clock")
+    for key in (ack_key, state_key, trans_key):  # declared now: their matching status (Node.heard) is
+        node.publisher(key)                      # settled by the first tick, not asked of a new publisher
     node.ready()
     last_status = time.time()
     while not node.stop.is_set():

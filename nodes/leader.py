@@ -355,6 +355,8 @@ def run_from_args(args: argparse.Namespace) -> int:
             node.counters["checkpoints"] += 1
             node.counters["checkpoint_seconds"] += time.perf_counter() - t
 
+    for key in (node.keys.leader_state, node.keys.leader_transition, node.keys.clock):
+        node.publisher(key)  # declared before the run: Node.heard is then settled at its first tick
     node.ready()
     t_end = time.time() + args.startup_timeout
     while time.time() < t_end and not node.stop.is_set() and (

@@ -68,21 +68,28 @@ def run_from_args(args: argparse.Namespace) -> int:
             samples += len(pending_l)
             pending_l.clear()
 
+    def take(item) -> None:
+        nonlocal done, want_plan
+        tag, m, _ = item
+        if tag == "transition":
+            row = [m["x"], m["y"], m["psi"], m["roll"], m["action"], m["x2"], m["y2"], m["psi2"], m["end_roll"]]
+            (pending_l if m["agent"] == "leader" else pending_f).append(row)
+        elif tag == "clock":
+            if m["phase"] == "done":
+                done = True
+            elif m["phase"] == "end":
+                want_plan = m["episode"]
+
     while not node.stop.is_set() and not done:
         item = node.get(0.0 if args.mode == "continuous" else 0.2)
         while item is not None:
-            tag, m, _ = item
-            if tag == "transition":
-                row = [m["x"], m["y"], m["psi"], m["roll"], m["action"], m["x2"], m["y2"], m["psi2"], m["end_roll"]]
-                (pending_l if m["agent"] == "leader" else pending_f).append(row)
-            elif tag == "clock":
-                if m["phase"] == "done":
-                    done = True
-                elif m["phase"] == "end":
-                    want_plan = m["episode"]
+            take(item)
             item = node.get(0.0)
         fold()
         if done:
+            for item in node.drain():  # the run's last transitions, if they come after its 'done'
+                take(item)
+            fold()
             break
         if args.mode == "episode" and want_plan is None:
             continue

@@ -193,13 +193,19 @@ def test_wrong_or_missing_credentials_neither_receive_nor_join(usrpwd_run):
     assert code == 0, err[-2000:]
     intruder = _last_json(out)
     assert intruder["ticks"] == 0 and intruder["updates"] == 0  # it never received a tick
-    # and the leader never counted it: every episode started with the one authenticated follower
+    # and the leader never counted it: every episode started with the one authenticated follower.
+    # (From the run's recording, which holds the whole run: the tap connects once the swarm is
+    # launched, and a run of three lockstep episodes can be over in 0.4 s, before it is matched.)
+    from mcap.reader import make_reader
+
     run = usrpwd_run["run"]
-    starts = [json.loads(p) for k, _, p in usrpwd_run["taps"]["right"] if k == Keys(run).clock]
-    starts = [m for m in starts if m["phase"] == "start"]
-    assert starts and all(m["followers"] == 1 for m in starts)
-    acks = {k for k, _, _ in usrpwd_run["taps"]["right"] if k.endswith("/ack")}
+    with open(usrpwd_run["summary"]["recording"], "rb") as f:
+        recorded = [(ch.topic, msg.data) for _, ch, msg in make_reader(f).iter_messages()]
+    starts = [m for m in (json.loads(d) for k, d in recorded if k == Keys(run).clock) if m["phase"] == "start"]
+    assert [m["episode"] for m in starts] == list(range(EPISODES)) and all(m["followers"] == 1 for m in starts)
+    acks = {k for k, _ in recorded if k.endswith("/ack")}
     assert acks == {Keys(run).ack("follower-0")}
+    assert {k for k, _, _ in usrpwd_run["taps"]["right"] if k.endswith("/ack")} <= acks
 
 
 def test_every_payload_on_the_wire_is_json_or_the_documented_binary_of_its_schema_not_pickle(usrpwd_run):
