@@ -184,12 +184,20 @@ class TickPump:
     pump busy leaves a note (``pending``) that the busy one reads before it lets go, so no
     completion is lost, and one that re-enters it (an ack released by a fault in ticks while a
     tick is being published) returns at once, its completion handled by the loop it is in.
+
+    It also keeps the acks of every tick (:meth:`book`) and decides when a tick is over
+    (:meth:`settle`) for the main thread when that paces the ticks itself (``--max-rate``, the
+    real-time clock).
     """
 
-    def __init__(self, node, lead_tick, acks: dict, acks_lock, awaited: dict, followers: set[str], steps: int,
-                 deadline: float, wait_followers: int):
-        self.node, self.publish, self.acks, self.acks_lock, self.awaited = node, lead_tick, acks, acks_lock, awaited
+    def __init__(self, node, lead_tick, followers: set[str], steps: int, deadline: float, wait_followers: int):
+        self.node, self.publish = node, lead_tick
         self.followers, self.steps, self.deadline, self.wait_followers = followers, steps, deadline, wait_followers
+        self.acks: dict[tuple[int, int], set[str]] = {}
+        # acks are booked under the links' lock, on Zenoh's thread or (acks held back by a fault in
+        # ticks) inside node.put: never call node.put while holding acks_lock
+        self.acks_lock = threading.Lock()
+        self.awaited: dict = {"tick": None, "nodes": set()}  # the tick waited for, and from whom
         self.guard = threading.Lock()
         self.pending = False
         self.active = False
@@ -231,6 +239,38 @@ class TickPump:
             else:
                 self.node.inbox.put(("tick_acked", {"episode": key[0], "tick": key[1]}, ""))
 
+    def settle(self, key: tuple[int, int], expected: set[str], t_deadline: float) -> str | None:
+        """Whether tick ``key`` is over: None while it waits for an ack; "complete" when every
+        follower of ``expected`` still alive has acknowledged it, "nobody" when none of them is
+        alive (a joiner starts at the next episode), "late" once ``t_deadline`` has passed. A tick
+        that is over has its acks dropped."""
+        waiting = expected & self.followers  # a follower that died meanwhile is no longer awaited
+        with self.acks_lock:
+            self.awaited["tick"], self.awaited["nodes"] = key, waiting
+            complete = bool(waiting) and waiting <= self.acks.get(key, set())
+        if complete:
+            outcome = "complete"
+        elif not waiting and (self.followers or self.wait_followers == 0):
+            outcome = "nobody"
+        elif time.perf_counter() >= t_deadline:
+            outcome = "late"
+        else:
+            return None
+        self.forget(key)
+        return outcome
+
+    def forget(self, key: tuple[int, int]) -> None:
+        """Drop the acks of tick ``key``; nothing is awaited until the next :meth:`settle`."""
+        with self.acks_lock:
+            self.acks.pop(key, None)
+            self.awaited["tick"] = None
+
+    def forget_before(self, episode: int) -> None:
+        """Drop the late acks of every episode before ``episode``."""
+        with self.acks_lock:
+            for key in [key for key in self.acks if key[0] < episode]:
+                del self.acks[key]
+
     def pump(self) -> None:
         """Advance as far as the acks allow (any thread)."""
         while True:
@@ -252,19 +292,10 @@ class TickPump:
 
     def _advance(self) -> None:
         while self.active and not self.done.is_set() and not self.node.stop.is_set():
-            key = (self.e, self.k)
-            waiting = self.expected & self.followers  # a follower that died meanwhile is no longer awaited
-            with self.acks_lock:
-                self.awaited["tick"], self.awaited["nodes"] = key, waiting
-                complete = bool(waiting) and waiting <= self.acks.get(key, set())
-            nobody = not waiting and (self.followers or self.wait_followers == 0)  # a joiner starts next episode
-            if not (complete or nobody):
-                if time.perf_counter() < self.t_deadline:
-                    return
-                self.timeouts += 1
-            with self.acks_lock:
-                self.acks.pop(key, None)
-                self.awaited["tick"] = None
+            outcome = self.settle((self.e, self.k), self.expected, self.t_deadline)
+            if outcome is None:
+                return
+            self.timeouts += outcome == "late"
             if self.k == self.steps:
                 self.done.set()
                 self.node.inbox.put(("episode_flown", {"episode": self.e}, ""))
@@ -302,12 +333,6 @@ def run_from_args(args: argparse.Namespace) -> int:
         raise
     followers = node.watch_alive("follower")
     others = {r: node.watch_alive(r) for r in filter(None, args.wait_nodes.split(","))}
-    acks: dict[tuple[int, int], set[str]] = {}
-    # acks are booked (TickPump.book) under the links' lock, on Zenoh's thread or (acks held back by a fault
-    # in ticks) inside node.put: never call node.put while holding acks_lock
-    acks_lock = threading.Lock()
-    awaited: dict = {"tick": None, "nodes": set()}  # the tick the main thread waits for, and from whom
-
     flight: dict = {"lead": None}  # the leader's flight of the episode in progress
 
     def publish_tick(e: int, k: int) -> None:
@@ -324,8 +349,7 @@ def run_from_args(args: argparse.Namespace) -> int:
                      roll=int(prev[3]), action=int(prev[4]), x2=float(row[0]), y2=float(row[1]),
                      psi2=float(row[2]), end_roll=float(row[5]))
 
-    pump = TickPump(node, publish_tick, acks, acks_lock, awaited, followers, args.steps, args.deadline,
-                    args.wait_followers)
+    pump = TickPump(node, publish_tick, followers, args.steps, args.deadline, args.wait_followers)
     gammas: set[int] = set()
     node.subscribe(node.keys.acks, "ack", handler=lambda m, _key: pump.book(m))
     evaluators = node.watch_alive("evaluator") if args.eval_barrier else set()
@@ -383,9 +407,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         lead = tr._fly_leader(LEADER, use_model=False)  # the same flight as the in-process trainer's
         if table is not None:
             table.episode = e
-        with acks_lock:
-            for key in [key for key in acks if key[0] < e]:  # late acks of past episodes
-                del acks[key]
+        pump.forget_before(e)  # late acks of past episodes
         eval_expected = set(evaluators)
         node.put(node.keys.clock, "clock", episode=e, tick=0, phase="start", episodes=args.episodes,
                  steps=args.steps, followers=len(followers))
@@ -417,22 +439,13 @@ def run_from_args(args: argparse.Namespace) -> int:
                 continue
             deadline = t_tick + args.deadline
             while not node.stop.is_set():
-                waiting = expected & followers  # a follower that died meanwhile is no longer awaited
-                with acks_lock:
-                    awaited["tick"], awaited["nodes"] = (e, k), waiting
-                    complete = bool(waiting) and waiting <= acks.get((e, k), set())
-                if complete:
+                outcome = pump.settle((e, k), expected, deadline)
+                if outcome is not None:
+                    timeouts += outcome == "late"
                     break
-                if not waiting and (followers or args.wait_followers == 0):
-                    break  # nobody who can answer this tick: a joiner starts at the next episode
-                left = deadline - time.perf_counter()
-                if left <= 0:
-                    timeouts += 1
-                    break
-                handle(node.get(min(left, 0.05)))
-            with acks_lock:
-                acks.pop((e, k), None)
-                awaited["tick"] = None
+                handle(node.get(max(0.0, min(deadline - time.perf_counter(), 0.05))))
+            else:
+                pump.forget((e, k))  # stopped while it waited
             if args.max_rate > 0:
                 t_next = t_tick + 1.0 / args.max_rate
                 while not node.stop.is_set() and time.perf_counter() < t_next:

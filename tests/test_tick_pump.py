@@ -31,16 +31,12 @@ class _Swarm:
 
     def __init__(self, followers=("f0", "f1"), deadline=2.0, answer=None, inline=None):
         self.node = _Node()
-        self.acks: dict = {}
-        self.lock = threading.Lock()
-        self.awaited: dict = {"tick": None, "nodes": set()}
         self.followers = set(followers)
         self.answer = set(followers) if answer is None else set(answer)
         self.inline = inline
         self.published: list[tuple[int, int]] = []
         self.threads: set[int] = set()
-        self.pump = TickPump(self.node, self.publish, self.acks, self.lock, self.awaited, self.followers, STEPS,
-                             deadline, 0)
+        self.pump = TickPump(self.node, self.publish, self.followers, STEPS, deadline, 0)
 
     def ack(self, name, e, k):
         self.pump.book({"node": name, "episode": e, "tick": k})  # what the leader's ack handler does
@@ -65,7 +61,7 @@ def test_every_tick_is_published_once_in_order():
         assert sw.pump.fly(e, set(sw.followers), handle=lambda item: None)
     assert sw.published == [(e, k) for e in range(3) for k in range(STEPS + 1)]
     assert sw.pump.ticks == 3 * (STEPS + 1) and sw.pump.timeouts == 0
-    assert sw.acks == {}  # every tick's acks were dropped once it was done
+    assert sw.pump.acks == {}  # every tick's acks were dropped once it was done
 
 
 def test_the_acking_threads_advance_the_ticks_while_the_main_thread_sleeps():
@@ -108,13 +104,29 @@ def test_a_completed_tick_wakes_the_main_thread_once_when_it_paces_the_ticks():
     """With --max-rate or the real-time clock the pump is not flying: book() puts one
     ("tick_acked", ...) in the inbox when the awaited tick is complete, and nothing before."""
     sw = _Swarm()
-    sw.awaited["tick"], sw.awaited["nodes"] = (0, 3), {"f0", "f1"}
+    assert sw.pump.settle((0, 3), {"f0", "f1"}, time.perf_counter() + 30) is None  # now awaited, as the paced loop does
     sw.pump.book({"node": "f0", "episode": 0, "tick": 3})
     sw.pump.book({"node": "f1", "episode": 0, "tick": 2})  # an old tick: booked, wakes nobody
     assert sw.node.inbox.empty()
     sw.pump.book({"node": "f1", "episode": 0, "tick": 3})
     assert sw.node.inbox.get_nowait() == ("tick_acked", {"episode": 0, "tick": 3}, "") and sw.node.inbox.empty()
     assert sw.published == []
+
+
+def test_settle_tells_complete_nobody_and_late_and_drops_the_acks_of_a_tick_that_is_over():
+    sw = _Swarm(followers=("f0", "f1"))
+    far = time.perf_counter() + 30
+    sw.pump.book({"node": "f0", "episode": 0, "tick": 1})
+    assert sw.pump.settle((0, 1), {"f0", "f1"}, far) is None
+    sw.pump.book({"node": "f1", "episode": 0, "tick": 1})
+    assert sw.pump.settle((0, 1), {"f0", "f1"}, far) == "complete" and (0, 1) not in sw.pump.acks
+    assert sw.pump.settle((0, 2), {"f0", "f1"}, time.perf_counter() - 1) == "late"
+    sw.followers.clear()  # every awaited follower has gone
+    assert sw.pump.settle((0, 3), {"f0", "f1"}, far) == "nobody"
+    sw.pump.book({"node": "f0", "episode": 0, "tick": 9})
+    sw.pump.book({"node": "f0", "episode": 1, "tick": 0})
+    sw.pump.forget_before(1)
+    assert list(sw.pump.acks) == [(1, 0)]
 
 
 def test_other_inbox_items_are_handled_and_a_stop_ends_the_episode_early():
