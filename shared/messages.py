@@ -497,11 +497,13 @@ def _fast_unpack(data: bytes, schema: str, run: str | None) -> dict[str, Any] | 
 def pack(schema: str, run: str, **fields: Any) -> bytes:
     """Build, validate and encode one message in the binary encoding (module docstring);
     only the schemas of :data:`BINARY_LAYOUTS`."""
-    if schema in _FAST:
-        data = _fast_pack(schema, run, fields)
-        if data is not None:
-            return data
-    return _pack(schema, run, fields)
+    return _pack_fields(schema, run, fields)
+
+
+def _pack_fields(schema: str, run: str, fields: dict[str, Any]) -> bytes:
+    """The fast path if it accepts the fields, else the general one (:func:`pack`, :func:`encode_wire`)."""
+    data = _fast_pack(schema, run, fields) if schema in _FAST else None
+    return data if data is not None else _pack(schema, run, fields)
 
 
 def _pack(schema: str, run: str, fields: dict[str, Any]) -> bytes:
@@ -571,8 +573,7 @@ def _unpack(data: bytes, schema: str, run: str | None) -> dict[str, Any]:
 def encode_wire(wire: str, schema: str, run: str, **fields: Any) -> bytes:
     """:func:`pack` for ``wire`` "binary" and a schema that has a binary layout, else :func:`encode`."""
     if wire == "binary" and schema in BINARY_LAYOUTS:
-        data = _fast_pack(schema, run, fields)  # what pack() does, without passing the fields on again
-        return data if data is not None else _pack(schema, run, fields)
+        return _pack_fields(schema, run, fields)
     return encode(schema, run, **fields)
 
 

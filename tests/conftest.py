@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from learner_world import World
+from learner_world import World, single_thread
 
 from swarm.grid import N_Q
 from swarm.params import M1, M2
@@ -27,3 +27,10 @@ def q_random() -> np.ndarray:
     """A seeded random flat Q-table of values 0, 10, 20, 30: greedy choices and δ are not trivial,
     and ties between actions are common, so the tie order (hold, −15°, +15°) matters."""
     return (np.random.default_rng(11).integers(0, 4, N_Q, dtype=np.int8) * 10).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """Single-threaded kernels for a whole module (``pytestmark = pytest.mark.usefixtures("one_thread")``):
+    followers then run in order and results are reproducible."""
+    yield from single_thread()

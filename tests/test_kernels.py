@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 import pytest
-from learner_world import T, World, kernel_followers, kernel_leader, keys_ref, random_model, single_thread
+from learner_world import T, World, kernel_followers, kernel_leader, keys_ref, random_model
 
 from benchmarks import learners_v1
 from swarm.episode_ref import (
@@ -33,11 +33,7 @@ from swarm.trainer import (
     leader_samples,
 )
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Single-threaded kernels: followers then run in order and results are reproducible."""
-    yield from single_thread()
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 # =====================================================================================

@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 import pytest
-from learner_world import T, single_thread
+from learner_world import T
 
 from evaluation.gamma import Evaluator
 from swarm.episode import (
@@ -30,11 +30,7 @@ from swarm.trainer import (
     episodes_to_benchmark,
 )
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Single-threaded kernels: followers then run in order and results are reproducible."""
-    yield from single_thread()
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 # =====================================================================================

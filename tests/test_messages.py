@@ -277,17 +277,23 @@ def test_hostile_binary_variants_are_rejected(schema):
             decode(data, schema, RUN)
 
 
+def _mutated(good: bytes, data, least_changes: int, least_length: int) -> bytes:
+    """``good`` with up to 4 bytes overwritten (at least ``least_changes``), then maybe cut to
+    ``least_length`` bytes or more."""
+    raw = bytearray(good)
+    for _ in range(data.draw(st.integers(least_changes, 4))):
+        raw[data.draw(st.integers(0, len(raw) - 1))] = data.draw(st.integers(0, 255))
+    if data.draw(st.booleans()):
+        raw = raw[:data.draw(st.integers(least_length, len(raw)))]
+    return bytes(raw)
+
+
 @settings(max_examples=400, deadline=None)
 @given(st.sampled_from(sorted(BINARY_LAYOUTS)), st.data())
 def test_mutated_binary_messages_raise_only_message_errors(schema, data):
-    raw = bytearray(pack(schema, RUN, **VALID[schema]))
-    for _ in range(data.draw(st.integers(1, 4))):
-        i = data.draw(st.integers(0, len(raw) - 1))
-        raw[i] = data.draw(st.integers(0, 255))
-    if data.draw(st.booleans()):
-        raw = raw[:data.draw(st.integers(0, len(raw)))]
+    raw = _mutated(pack(schema, RUN, **VALID[schema]), data, 1, 0)
     try:
-        out = decode(bytes(raw), schema, RUN)
+        out = decode(raw, schema, RUN)
     except MessageError:
         return
     # whatever gets through satisfies the schema, in both encodings
@@ -366,13 +372,7 @@ def test_fast_binary_decoding_accepts_exactly_what_the_general_path_accepts(sche
     """decode() takes a fast path for binary messages; it must give what the general path gives
     (unpack, then validate against the schema): the same object in the same key order, or the
     same error, on valid, mutated and truncated messages, with or without the receiver's run id."""
-    raw = bytearray(pack(schema, RUN, **VALID[schema]))
-    for _ in range(data.draw(st.integers(0, 4))):
-        i = data.draw(st.integers(0, len(raw) - 1))
-        raw[i] = data.draw(st.integers(0, 255))
-    if data.draw(st.booleans()):
-        raw = raw[:data.draw(st.integers(1, len(raw)))]
-    raw = bytes(raw)
+    raw = _mutated(pack(schema, RUN, **VALID[schema]), data, 0, 1)
     assert _outcome(lambda: decode(raw, schema, run)) == _outcome(lambda: _general_decode(raw, schema, run))
 
 

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from learner_world import T, random_model, single_thread
+from learner_world import T, random_model
 
 from swarm.episode import (
     learn_model,
@@ -28,11 +28,7 @@ from swarm.trainer import (
 )
 from swarm.transition import step as table_step
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Single-threaded kernels: followers then run in order and results are reproducible."""
-    yield from single_thread()
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 # =====================================================================================
