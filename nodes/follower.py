@@ -70,7 +70,6 @@ def run_from_args(args: argparse.Namespace) -> int:
     # The leader's broadcast: every tick is acted on, but its content goes through this link
     # (clean unless a rule matches), driven here rather than in Node.subscribe
     link = node.links.manual(node.keys.leader_state)
-    clean = node.links.rule_of(node.keys.leader_state) is None
     rows = nominal_rows(tr.bank.tan_integral)
     state_key = node.keys.follower_state(node.name)
     trans_key = node.keys.follower_transition(node.name)
@@ -91,17 +90,10 @@ def run_from_args(args: argparse.Namespace) -> int:
                 st["newest"] = msg  # the start is known exactly
             elif e != batch.episode:
                 return  # joined mid-episode: wait for the next episode's first tick
-            elif clean:  # no fault on the broadcast: what arrives is the newest, counted as the link would
-                with node.links.lock:
-                    link.counters["offered"] += 1
-                    link.counters["delivered"] += 1
-                if k > st["newest"]["tick"]:
-                    st["newest"] = msg
             else:
                 with node.links.lock:
                     now = float(k) if link.faults.unit == "ticks" else time.time() * 1000.0
-                    link.send(msg, now)
-                    for m in link.due(now):
+                    for m in link.pass_on(msg, now):
                         if m["episode"] == e and m["tick"] > st["newest"]["tick"]:
                             st["newest"] = m
             newest = st["newest"]

@@ -133,6 +133,8 @@ class FaultyLink:
         self._bad = False
         self._queue: list[tuple[float, int, Any]] = []
         self._n = 0
+        self._clean = self.faults == LinkFaults()
+        """No fault at all: :meth:`pass_on` hands every message straight back."""
 
     def _lost(self) -> bool:
         f = self.faults
@@ -164,6 +166,16 @@ class FaultyLink:
     def _push(self, t: float, msg: Any) -> None:
         heapq.heappush(self._queue, (t, self._n, msg))
         self._n += 1
+
+    def pass_on(self, msg: Any, now: float) -> list[Any]:
+        """:meth:`send` then :meth:`due` at ``now``; a link without faults gives the message straight
+        back, counted as those two would count it, without queueing it."""
+        if self._clean and not self._queue:
+            self.counters["offered"] += 1
+            self.counters["delivered"] += 1
+            return [msg]
+        self.send(msg, now)
+        return self.due(now)
 
     def due(self, now: float) -> list[Any]:
         """Messages whose delivery time is ≤ ``now``, in delivery order."""

@@ -68,6 +68,21 @@ def test_a_clean_link_is_counted_and_untouched():
     assert row["rule"] == "" and row["offered"] == row["delivered"] == 20 and got == list(range(20))
 
 
+def test_pass_on_is_send_then_due_and_a_clean_link_hands_messages_straight_back():
+    from shared.faults import FaultyLink, LinkFaults
+
+    for faults in (LinkFaults(), LinkFaults(latency=2), LinkFaults(loss=0.3, duplicate=0.2, reorder=0.2)):
+        a, b = FaultyLink("k@n", faults, seed=5), FaultyLink("k@n", faults, seed=5)
+        got_a, got_b = [], []
+        for t in range(40):
+            got_a += a.pass_on(t, float(t))
+            b.send(t, float(t))
+            got_b += b.due(float(t))
+        assert got_a == got_b and a.counters == b.counters and a.pending == b.pending, faults
+        if faults == LinkFaults():
+            assert got_a == list(range(40)) and a.pending == 0 and a.counters["delivered"] == 40
+
+
 def test_rules_select_by_key_role_pair_and_receiver():
     cfg = ('[[link]]\nlink = "leader->all"\nreceiver = "planner"\nloss = 1.0\n'
            '[[link]]\nkey = "flock/*/follower/*/transition"\nreceiver = "follower-1*"\nduplicate = 1.0\n'
