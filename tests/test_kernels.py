@@ -266,3 +266,34 @@ def test_leader_flies_kinematics(worlds, name):
             worst = max(worst, math.hypot(x - out[k + 1, 0], y - out[k + 1, 1]))
             assert abs(wrap_angle(psi - out[k + 1, 2])) < 1e-9
     assert worst < 2e-3, f"{name} leader drifts {worst:.4f} m per step from (3.5)"
+
+
+def test_the_planner_phase_benchmark_times_the_kernels_arithmetic(worlds):
+    """benchmarks/planner_phases.py times a part of the planner step alone: on steps the kernel flew it
+    must give the kernel's recorded successors bit for bit, its rows and costs must be those of the
+    state it reaches, and its check must fail on a successor that is off by one ulp."""
+    from benchmarks import planner_phases as pp
+    from swarm.cost import g_ref
+    from swarm.episode import state_row
+
+    w = worlds["M1"]
+    tr = Trainer(M1, LearnerConfig(algorithm="dyna", followers=5, planner_agents=300, episodes=3), bank=w.bank,
+                 table=w.table)
+    for _ in range(2):
+        tr.run_episode()
+    inp = pp.flown_inputs(tr, 200)
+    n = inp["x"].shape[0]
+    assert n > 1000
+    out = pp.check(inp, tr)
+    lead = inp["leader"]
+    for i in range(0, n, 97):
+        k1 = inp["k"][i] + 1
+        x2, y2, psi2, p2 = out["succ"][i]
+        dx, dy = x2 - lead[k1, 0], y2 - lead[k1, 1]
+        c, s = math.cos(lead[k1, 2]), math.sin(lead[k1, 2])
+        z1, z2, z3 = c * dx + s * dy, -s * dx + c * dy, wrap_angle(psi2 - lead[k1, 2])
+        assert out["costs"][i] == pytest.approx(g_ref(z1, z2, z3), abs=1e-9)
+        assert out["rows"][i] == state_row(z1, z2, z3, int(p2), int(lead[k1, 3]), int(lead[k1, 4]))
+    inp["succ"][n // 2, 1] = np.nextafter(inp["succ"][n // 2, 1], np.inf)
+    with pytest.raises(AssertionError, match="1 of"):
+        pp.check(inp, tr)
