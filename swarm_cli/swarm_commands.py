@@ -92,8 +92,9 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
 
     Every node is its own process, talking over Zenoh (peers on loopback, no router, no
     Docker) and learning into one Q-table in shared memory. Prints a live summary, ends
-    with the learning curve and the recording's path, and on Ctrl-C or at the end stops
-    every process and removes the shared-memory segment.
+    with the learning curve (printed, and plotted to learning_curve.png in the run's folder)
+    and the recording's path, and on Ctrl-C or at the end stops every process and removes
+    the shared-memory segment.
     """
     from shared.keys import check_run
 
@@ -141,6 +142,8 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
         click.echo("learning curve (episode: Γ_Ave):")
         for pt in curve:
             click.echo(f"  {pt['episode']:5d}: {pt['gamma_ave']:9.3f}  (σ {pt['sigma']:.3f})")
+    if (summary.get("plots") or {}).get("learning_curve"):
+        click.echo(f"learning-curve plot: {summary['plots']['learning_curve']}")
     if not no_recorder:
         click.echo(f"recording: {summary['recording']}")
     if as_json:

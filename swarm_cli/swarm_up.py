@@ -217,8 +217,31 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
     ev = summary["node_summaries"].get("evaluator") or {}
     summary["curve"] = ev.get("curve", [])
     summary["leader"] = summary["node_summaries"].get("leader")
+    if summary["curve"]:
+        summary["plots"] = {"learning_curve": curve_plot(summary["curve"], ev.get("baseline"), out, run, cfg, say)}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def curve_plot(curve: list[dict], baseline: dict | None, out: Path, run: str, cfg: UpConfig, say) -> str | None:
+    """The evaluator's learning curve as ``<out>/learning_curve.png`` (Γ_Ave against episode,
+    with the baseline's Γ_Ave as a line when one was given); its path, or None (and a warning)
+    if it could not be drawn: a plot never costs the run its summary."""
+    try:
+        from evaluation.plots import learning_curve_figure
+
+        ep = [pt["episode"] for pt in curve]
+        ga = [pt["gamma_ave"] for pt in curve]
+        uavs = f"{cfg.followers} followers" if cfg.count == 1 else f"{cfg.followers} x {cfg.count} followers"
+        name = f"swarm, {uavs}" + (f", {cfg.planner_agents:,} planner agents" if cfg.planner else "")
+        path = learning_curve_figure({name: (ep, ga)}, out / "learning_curve.png",
+                                     benchmark=baseline["gamma_ave"] if baseline else None,
+                                     benchmark_label=baseline["name"] if baseline else "",
+                                     title=f"Learning curve of run {run} ({cfg.model}, as the evaluator published it)")
+        return str(path)
+    except Exception as exc:  # noqa: BLE001 - any failure to draw is reported, never raised
+        say(f"  warning: the learning-curve plot could not be drawn: {exc!r}")
+        return None
 
 
 def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say, env: dict[str, str]) -> None:
