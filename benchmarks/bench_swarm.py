@@ -10,11 +10,12 @@
 - the planner node's throughput (TD updates per second) against the in-process planner's,
   like for like: the swarm with --plan-barrier (the planner plans while on-line flight
   waits, as Algorithm 2 does in process) against the in-process trainer flying the same
-  episodes with the same settings; and, for information, the concurrent planner (no barrier),
-  which shares the two cores with the lockstep swarm;
+  episodes with the same settings, alternated pair by pair (``--planner-pairs``, 3), each
+  pair's ratio reported and their median against the target; and, for information, the
+  concurrent planner (no barrier), which shares the two cores with the lockstep swarm;
 - resident memory per node and for the whole swarm, with the shared table counted once.
 
-    python benchmarks/bench_swarm.py [--episodes 40]
+    python benchmarks/bench_swarm.py [--episodes 40] [--planner-agents 2000000] [--planner-episodes 6]
 
 Ends with one JSON line. Targets (issue 4): ≥ 1000 lockstep ticks/s; the planner keeps
 ≥ 90% of its in-process throughput; the Q-table is held once.
@@ -134,6 +135,8 @@ def main() -> None:
     ap.add_argument("--planner-agents", type=int, default=2_000_000)
     ap.add_argument("--planner-episodes", type=int, default=6)
     ap.add_argument("--lockstep-runs", type=int, default=3, help="lockstep swarms flown one after the other")
+    ap.add_argument("--planner-pairs", type=int, default=3,
+                    help="in-process planner runs and planner-node swarms, alternated; the ratio is their median")
     a = ap.parse_args()
     out = tempfile.mkdtemp(prefix="bench-swarm-")
     res: dict = {}
@@ -178,28 +181,40 @@ def main() -> None:
     from swarm.trainer import LearnerConfig, Trainer
 
     n_ep = a.planner_episodes
-    tr = Trainer(M1, LearnerConfig(algorithm="dyna", followers=5, planner_agents=a.planner_agents, episodes=n_ep))
-    ups, secs = 0, 0.0
-    for _ in range(n_ep):
-        rep = tr.run_episode()
-        ups += rep.planner_updates
-        secs += rep.planner_seconds
-    inproc = ups / secs
+
+    def in_process() -> float:
+        tr = Trainer(M1, LearnerConfig(algorithm="dyna", followers=5, planner_agents=a.planner_agents, episodes=n_ep))
+        ups, secs = 0, 0.0
+        for _ in range(n_ep):
+            rep = tr.run_episode()
+            ups += rep.planner_updates
+            secs += rep.planner_seconds
+        return ups / secs
+
     common = ["--episodes", str(n_ep), "--followers", "5", "--planner-agents", str(a.planner_agents), "--stride",
               "1000"]
-    s, peak = swarm([*common, "--plan-barrier"], f"bp{os.getpid()}", out, sample=True)
-    node = s["node_summaries"]["planner"]
+    pairs, peak = [], {}
+    for i in range(a.planner_pairs):  # in process, then the node, pair after pair: each ratio under one load
+        inproc = in_process()
+        s, pk = swarm([*common, "--plan-barrier"], f"bp{os.getpid()}x{i}", out, sample=i == 0)
+        peak = peak or pk
+        node = s["node_summaries"]["planner"]
+        pairs.append({"in_process_updates_per_s": inproc, "node_updates_per_s": node["updates_per_s"],
+                      "ratio": node["updates_per_s"] / inproc, "node_passes": node["passes"]})
+        print(f"planner pair {i + 1}, {n_ep} episodes x {a.planner_agents:,} agents: node (--plan-barrier) "
+              f"{node['updates_per_s'] / 1e6:.2f} M updates/s over {node['passes']} passes, in process "
+              f"{inproc / 1e6:.2f} M/s -> {pairs[-1]['ratio']:.2f}", flush=True)
+    ratio = statistics.median(p["ratio"] for p in pairs)
+    inproc = statistics.median(p["in_process_updates_per_s"] for p in pairs)
     s_conc, _ = swarm(common, f"bc{os.getpid()}", out)
     conc = s_conc["node_summaries"]["planner"]
-    res["planner"] = {"in_process_updates_per_s": inproc, "node_updates_per_s": node["updates_per_s"],
-                      "ratio": node["updates_per_s"] / inproc, "node_passes": node["passes"],
+    res["planner"] = {"pairs": pairs, "ratio": ratio, "in_process_updates_per_s": inproc,
                       "concurrent_node_updates_per_s": conc["updates_per_s"], "concurrent_passes": conc["passes"],
                       "concurrent_ratio": conc["updates_per_s"] / inproc}
-    print(f"planner, {n_ep} episodes x {a.planner_agents:,} agents: node (--plan-barrier) "
-          f"{node['updates_per_s'] / 1e6:.2f} M updates/s over {node['passes']} passes, in process "
-          f"{inproc / 1e6:.2f} M/s -> {res['planner']['ratio']:.2f} (target >= 0.90)")
+    print(f"planner node against the in-process planner: median ratio {ratio:.2f} over {len(pairs)} pairs "
+          f"({min(p['ratio'] for p in pairs):.2f}-{max(p['ratio'] for p in pairs):.2f}; target >= 0.90)")
     print(f"planner node without the barrier (planning beside the lockstep swarm): {conc['updates_per_s'] / 1e6:.2f} "
-          f"M/s over {conc['passes']} passes -> {res['planner']['concurrent_ratio']:.2f}")
+          f"M/s over {conc['passes']} passes -> {res['planner']['concurrent_ratio']:.2f} of the median in-process rate")
     total_anon = sum(v["RssAnon"] for v in peak.values())
     max_shm = max((v["RssShmem"] for v in peak.values()), default=0)
     res["memory_kb"] = {"per_node": peak, "sum_private_kb": total_anon, "shared_table_kb_max_mapped": max_shm,
