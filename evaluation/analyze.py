@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import struct
 import sys
@@ -98,6 +99,8 @@ def read_recording(path: str | Path) -> Recording:
         if len(head) == len(MAGIC) and head != MAGIC:
             raise ValueError(f"{path} is not an MCAP file")
         if len(head) < len(MAGIC):
+            if not MAGIC.startswith(head):
+                raise ValueError(f"{path} is not an MCAP file")
             return Recording(path, topics, True, f"file of {len(head)} bytes ends inside the magic", 0)
         f.seek(0)
         # Sequential reading needs no summary; validate_crcs checks each chunk's CRC, and a
@@ -130,8 +133,12 @@ def read_recording(path: str | Path) -> Recording:
                         orphans += 1
                         continue
                     try:
-                        td.messages.append((record.log_time, json.loads(record.data)))
+                        msg = json.loads(record.data)
                     except (ValueError, UnicodeDecodeError):
+                        msg = None
+                    if isinstance(msg, dict):
+                        td.messages.append((record.log_time, msg))
+                    else:  # not JSON, or JSON that is not an object: no message of this project
                         td.undecodable += 1
                 elif isinstance(record, Footer):
                     truncated = False  # the trailing magic is still checked by the reader
@@ -152,31 +159,123 @@ def read_recording(path: str | Path) -> Recording:
 
 
 # --- analysis -----------------------------------------------------------------------------
-def _tick_gaps(messages: list[tuple[int, dict[str, Any]]]) -> dict[str, Any]:
+def clock_flights(rec: Recording) -> tuple[dict[int, list[tuple[int, bool]]], int | None]:
+    """The flights of every episode by the recorded clock: episode → [(log time of its 'start',
+    whether an 'end' of that episode followed before the next 'start')], in time order (a leader
+    restarted with --resume flies its interrupted episode again), and the run's steps (None
+    without a clock)."""
+    starts: dict[int, list[int]] = defaultdict(list)
+    ends: dict[int, list[int]] = defaultdict(list)
+    steps = None
+    for td in rec.topics.values():
+        if td.schema != "clock":
+            continue
+        for t, m in td.messages:
+            e, phase = m.get("episode"), m.get("phase")
+            if not isinstance(e, int):
+                continue
+            if isinstance(m.get("steps"), int):
+                steps = m["steps"]
+            if phase == "start":
+                starts[e].append(t)
+            elif phase == "end":
+                ends[e].append(t)
+    flights: dict[int, list[tuple[int, bool]]] = {}
+    for e, ts in starts.items():
+        ts = sorted(ts)
+        flights[e] = [(t, any(t <= te < (ts[i + 1] if i + 1 < len(ts) else float("inf")) for te in ends.get(e, ())))
+                      for i, t in enumerate(ts)]
+    return flights, steps
+
+
+def _expected_range(schema: str | None, agent: Any, steps: int | None, ended: bool) -> tuple[int | None, int | None]:
+    """The ticks a stream must hold in one flight of an episode, (first, last), None where it
+    need not: every stream that flies from the episode's first tick starts at 0 (a follower
+    that joins mid-episode sends nothing until the next one); the leader's state and transition
+    and the acknowledgements of a follower that flies the whole episode run to its end, while a
+    follower's own state and transitions end when it leaves X²."""
+    if schema not in ("leader_state", "transition", "ack", "follower_state"):
+        return None, None
+    last = None
+    if ended and steps is not None:
+        if schema in ("leader_state", "ack"):
+            last = steps
+        elif schema == "transition" and agent == "leader":
+            last = steps - 1
+    return 0, last
+
+
+def _tick_gaps(messages: list[tuple[int, dict[str, Any]]], schema: str | None = None,
+               flights: dict[int, list[tuple[int, bool]]] | None = None, steps: int | None = None) -> dict[str, Any]:
     """Missing ticks of a stream of messages carrying ``episode`` and ``tick``; streams of
-    several UAVs (``follower``/``agent`` fields) are followed separately."""
-    groups: dict[tuple, list[int]] = defaultdict(list)
-    for _, m in messages:
-        groups[(m["episode"], m.get("agent"), m.get("follower"))].append(m["tick"])
+    several UAVs (``follower``/``agent`` fields) are followed separately.
+
+    With the recorded clock (``flights``, ``steps``: :func:`clock_flights`) each episode's
+    messages are split into the flights of that episode by their log times, so a re-flown
+    episode is counted as a second flight and not as duplicates, and a flight's first and last
+    ticks are checked where the stream must hold them (:func:`_expected_range`): ticks lost at
+    either end, and leader streams of a flight with no message at all, are missing ticks too.
+    Without a clock only the ticks between the first and last seen are checked."""
+    flights = flights or {}
+    groups: dict[tuple, list[tuple[int, int]]] = defaultdict(list)
+    for t, m in messages:
+        e = m["episode"]
+        starts = [ts for ts, _ in flights.get(e, ())]
+        fl = max(0, bisect.bisect_right(starts, t) - 1)
+        groups[(e, fl, m.get("agent"), m.get("follower"))].append((t, m["tick"]))
+    if schema in ("leader_state", "transition") and steps is not None:  # flights the leader's streams missed entirely
+        agents = {m.get("agent") for _, m in messages} if schema == "transition" else {None}
+        if schema == "transition" and agents != {"leader"}:
+            agents = set()  # a follower's transitions: no flight is owed
+        for e, fls in flights.items():
+            for fl, _ in enumerate(fls):
+                for agent in agents:
+                    key = (e, fl, agent, 0 if schema == "transition" else None)
+                    if not any(k[:3] == key[:3] for k in groups):
+                        groups[key] = []
     missing = dup = back = 0
     jumps: list[dict[str, Any]] = []
-    for (episode, _agent, follower), ticks in sorted(groups.items(), key=lambda kv: repr(kv[0])):
+
+    def jump(episode: int, fl: int, follower: Any, a: int, b: int) -> None:
+        nonlocal missing
+        missing += b - a - 1
+        if len(jumps) < MAX_JUMPS:
+            j = {"episode": episode, "after": a, "before": b, "missing": b - a - 1}
+            if follower is not None:
+                j["follower"] = follower
+            if fl:
+                j["flight"] = fl
+            jumps.append(j)
+
+    for (episode, fl, agent, follower), seen in sorted(groups.items(), key=lambda kv: repr(kv[0])):
+        ticks = [tick for _, tick in seen]
         prev = None
-        for t in ticks:
-            if prev is not None and t < prev:
+        for tk in ticks:
+            if prev is not None and tk < prev:
                 back += 1
-            prev = t
+            prev = tk
         uniq = sorted(set(ticks))
         dup += len(ticks) - len(uniq)
+        fls = flights.get(episode)
+        ended = bool(fls) and fls[min(fl, len(fls) - 1)][1]
+        first, last = _expected_range(schema, agent, steps, ended) if fls else (None, None)
+        if not uniq:
+            if last is not None:
+                jump(episode, fl, follower, -1, last + 1)
+            continue
+        if first is not None and uniq[0] > first:
+            jump(episode, fl, follower, first - 1, uniq[0])
         for a, b in zip(uniq, uniq[1:], strict=False):
             if b - a > 1:
-                missing += b - a - 1
-                if len(jumps) < MAX_JUMPS:
-                    j = {"episode": episode, "after": a, "before": b, "missing": b - a - 1}
-                    if follower is not None:
-                        j["follower"] = follower
-                    jumps.append(j)
+                jump(episode, fl, follower, a, b)
+        if last is not None and uniq[-1] < last:
+            jump(episode, fl, follower, uniq[-1], last + 1)
     return {"missing_ticks": missing, "jumps": jumps, "duplicates": dup, "out_of_order": back}
+
+
+def _is_tick(m: dict[str, Any]) -> bool:
+    """A message of a tick stream: integer ``episode`` and ``tick`` (as every schema of the project has them)."""
+    return all(isinstance(m.get(k), int) and not isinstance(m.get(k), bool) for k in ("episode", "tick"))
 
 
 def _max_gap(times: list[int]) -> float | None:
@@ -185,14 +284,39 @@ def _max_gap(times: list[int]) -> float | None:
     return max(b - a for a, b in zip(times, times[1:], strict=False)) / 1e9
 
 
+def _names_by_role(rec: Recording) -> dict[str, set[str]]:
+    """Role → the names of the nodes of that role, from the recorded status messages."""
+    out: dict[str, set[str]] = defaultdict(set)
+    for td in rec.topics.values():
+        if td.schema == "status":
+            for _, m in td.messages:
+                if isinstance(m.get("role"), str) and isinstance(m.get("node"), str):
+                    out[m["role"]].add(m["node"])
+    return out
+
+
+def _resolve_node(node: str | None, by_role: dict[str, set[str]]) -> str | None:
+    """The node of a topic: a key of the leader's or the evaluator's own (``leader``/...,
+    ``clock``, ``eval/``) names a role, not a node; it is the one node of that role when the
+    status messages name exactly one (a node started without --node is ``<role>-<pid>``)."""
+    names = by_role.get(node or "", set())
+    if node in ("leader", "evaluator") and len(names) == 1:
+        return next(iter(names))
+    return node
+
+
 def analyze(path: str | Path | Recording, out_dir: str | Path | None = None,
             episode: int | None = None) -> dict[str, Any]:
     """Analyse a recording (a path, or a :class:`Recording` already read).
 
     Returns a dict: ``gamma`` (the Γ_Ave series as published: {episode, gamma_ave, sigma, n}),
-    ``topics`` (topic → {count, rate_hz, node, schema}; ``rate_hz`` is count / span of the log
-    times, None below two messages), ``nodes`` (node → messages), ``gaps`` (topic →
-    {max_gap_s, and for tick streams missing_ticks, jumps, duplicates, out_of_order}),
+    ``topics`` (topic → {count, rate_hz, node, schema}; ``rate_hz`` is (count − 1) / span of the
+    log times, the intervals per second, None below two messages), ``nodes`` (node → messages,
+    each message counted for the node it names in its ``node`` field, else for the topic's node:
+    the node segment of its key, or for the leader's and the evaluator's own keys the one node of
+    that role the status messages name), ``gaps`` (topic → {max_gap_s, and for tick streams
+    missing_ticks, jumps, duplicates, out_of_order}: :func:`_tick_gaps`, by the flights of the
+    recorded clock),
     ``truncated``, ``error``, ``runs``, ``duration_s``, ``messages``, ``liveliness``, ``links``
     (:func:`link_table`) and, with ``out_dir``, ``plots`` (name → PNG path). ``episode`` selects the episode of the
     trajectory plot (default: the last one recorded).
@@ -206,11 +330,14 @@ def analyze(path: str | Path | Recording, out_dir: str | Path | None = None,
     liveliness: list[dict[str, Any]] = []
     t_min: int | None = None
     t_max: int | None = None
+    flights, steps = clock_flights(rec)
+    by_role = _names_by_role(rec)
     for name, td in sorted(rec.topics.items()):
         times = [t for t, _ in td.messages]
         n = len(times)
         span = (times[-1] - times[0]) / 1e9 if n >= 2 else 0.0
-        topics[name] = {"count": n, "rate_hz": (n / span if span > 0 else None), "node": td.node,
+        node = _resolve_node(td.node, by_role)
+        topics[name] = {"count": n, "rate_hz": ((n - 1) / span if span > 0 else None), "node": node,
                         "schema": td.schema}
         if n:
             t_min = times[0] if t_min is None else min(t_min, times[0])
@@ -219,12 +346,14 @@ def analyze(path: str | Path | Recording, out_dir: str | Path | None = None,
         if len(parts) >= 2 and parts[0] == "flock":
             runs.add(parts[1])
         runs.update(m["run"] for _, m in td.messages if isinstance(m.get("run"), str))
-        if td.node is not None:
-            nodes[td.node] += n
+        if node is not None:  # each message by the node it names, if it names one
+            for _, m in td.messages:
+                sender = m.get("node")
+                nodes[sender if isinstance(sender, str) and sender else node] += 1
         g: dict[str, Any] = {"max_gap_s": _max_gap(times)}
         # tick streams (the clock's ticks mark episode phases, not a stream)
-        if n and td.schema != "clock" and all("tick" in m and "episode" in m for _, m in td.messages):
-            g.update(_tick_gaps(td.messages))
+        if n and td.schema != "clock" and all(_is_tick(m) for _, m in td.messages):
+            g.update(_tick_gaps(td.messages, td.schema, flights, steps))
         gaps[name] = g
         if td.schema == "gamma":
             gamma.extend({k: m[k] for k in ("episode", "gamma_ave", "sigma", "n")} for _, m in td.messages)

@@ -215,9 +215,16 @@ class Recorder:
             except Exception as exc:  # a closed session: nothing more will arrive anyway
                 print(f"[recorder] undeclare failed: {exc}", file=self.log)
         self._subs.clear()
-        self._queue.put(_STOP)
         assert self._thread is not None and self._writer is not None and self._file is not None
-        self._thread.join(timeout)
+        t_end = time.monotonic() + timeout
+        while self._thread.is_alive():  # a full queue must not block the stop for ever
+            try:
+                self._queue.put(_STOP, timeout=0.1)
+                break
+            except queue.Full:
+                if time.monotonic() >= t_end:
+                    break
+        self._thread.join(max(0.0, t_end - time.monotonic()))
         if self._thread.is_alive():
             self.error = self.error or "writer thread did not stop in time"
             print(f"[recorder] {self.error}", file=self.log)
@@ -280,14 +287,22 @@ class Recorder:
                 try:
                     self._handle(item)
                 except Exception as exc:  # never let one sample kill the recording
-                    with self._lock:
-                        self.rejected["write_error"] += 1
-                    if self.error is None:
-                        self.error = f"writing a sample of {item[1]} failed: {exc!r}"
-                        print(f"[recorder] {self.error}", file=self.log)
+                    self._write_failed(f"writing a sample of {item[1]} failed: {exc!r}")
             if (self.flush_interval is not None and self._pending
                     and time.monotonic() - self._last_flush >= self.flush_interval):
-                self._flush_chunk()
+                try:
+                    self._flush_chunk()
+                except Exception as exc:  # a full disk: reported, and the thread goes on draining the queue
+                    self._pending = 0
+                    self._last_flush = time.monotonic()
+                    self._write_failed(f"closing a chunk failed: {exc!r}")
+
+    def _write_failed(self, what: str) -> None:
+        with self._lock:
+            self.rejected["write_error"] += 1
+        if self.error is None:
+            self.error = what
+            print(f"[recorder] {self.error}", file=self.log)
 
     def _flush_chunk(self) -> None:
         assert self._writer is not None

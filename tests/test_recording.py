@@ -385,3 +385,149 @@ def test_binary_messages_are_recorded_as_the_json_of_what_they_decode_to(tmp_pat
     with open(path, "rb") as f:
         for _, _, message in make_reader(f).iter_messages():
             assert message.data[:1] == b"{"
+
+
+# --- the writer's failures, and what analyze makes of streams with gaps -------------------
+T0 = 1_700_000_000_000_000_000
+
+
+def test_a_failed_chunk_close_is_reported_and_the_recording_goes_on(tmp_path):
+    """A chunk closed on the timer that cannot be written (a full disk) is an error in the
+    summary, the writer thread lives on, and what comes after it is recorded."""
+    path = tmp_path / "flushfail.mcap"
+    rec = recmod.Recorder(RUN, path, None, chunk_size=1 << 20, flush_interval=0.02)
+    rec.start()
+    real_flush, calls = rec._writer.flush, []
+
+    def flush_once_failing():
+        calls.append(1)
+        if len(calls) == 1:
+            raise OSError(27, "File too large")
+        real_flush()
+
+    rec._writer.flush = flush_once_failing
+    for k in range(5):
+        rec.feed(K.leader_state, encode("leader_state", RUN, **leader_fields(k)), T0 + k)
+    t_end = time.time() + 5
+    while not calls and time.time() < t_end:
+        time.sleep(0.01)
+    time.sleep(0.1)
+    assert rec._thread.is_alive() and "closing a chunk failed" in rec.error
+    for k in range(5, 10):
+        rec.feed(K.leader_state, encode("leader_state", RUN, **leader_fields(k)), T0 + k)
+    s = rec.stop()
+    assert s["rejected_by"].get("write_error") == 1 and s["messages"] == 10
+    ticks = [m["tick"] for _, m in read_recording(path).topics[K.leader_state].messages]
+    assert ticks[-5:] == [5, 6, 7, 8, 9]
+
+
+def test_stop_ends_with_a_full_queue_and_a_dead_writer(tmp_path):
+    rec = recmod.Recorder(RUN, tmp_path / "full.mcap", None, flush_interval=None)
+    rec.start()
+    rec._queue.put(recmod._STOP)  # the writer thread ends, as if it had died
+    rec._thread.join(5)
+    for _ in range(recmod.QUEUE_MAX):
+        rec._offer(("data", K.leader_state, b"{}", 0))
+    th = threading.Thread(target=rec.stop, kwargs={"timeout": 1.0}, daemon=True)
+    th.start()
+    th.join(10)
+    assert not th.is_alive()
+
+
+def _clock(episode: int, phase: str, steps: int = 30) -> bytes:
+    return encode("clock", RUN, episode=episode, tick=0 if phase == "start" else steps, phase=phase, episodes=4,
+                  steps=steps, followers=1)
+
+
+def test_gaps_follow_the_clocks_flights(tmp_path):
+    """Ticks lost at either end of an episode, an episode with no leader state at all, and an
+    episode flown again by a restarted leader: counted exactly, the second flight not as duplicates."""
+    path = tmp_path / "flights.mcap"
+    rec = recmod.Recorder(RUN, path, None, flush_interval=None)
+    rec.start()
+    t = [T0]
+
+    def feed(key: str, data: bytes) -> None:
+        t[0] += 1_000_000
+        rec.feed(key, data, t[0])
+
+    def state(e: int, k: int) -> None:
+        feed(K.leader_state, encode("leader_state", RUN, **leader_fields(k, e)))
+        feed(K.ack("f1"), encode("ack", RUN, node="f1", episode=e, tick=k, followers=1, learning=1))
+
+    feed(K.clock, _clock(0, "start"))
+    for k in range(25):  # ticks 25..30 lost
+        state(0, k)
+    feed(K.clock, _clock(0, "end"))
+    feed(K.clock, _clock(1, "start"))  # nothing of episode 1
+    feed(K.clock, _clock(1, "end"))
+    feed(K.clock, _clock(2, "start"))
+    for k in range(6, 31):  # ticks 0..5 lost
+        state(2, k)
+    feed(K.clock, _clock(2, "end"))
+    feed(K.clock, _clock(3, "start"))
+    for k in (0, 1, 2, 3, 7, 8, 9, 10):  # 4..6 lost, then the leader dies: the flight ends at 10
+        state(3, k)
+    feed(K.clock, _clock(3, "start"))  # flown again, whole
+    for k in range(31):
+        state(3, k)
+    feed(K.clock, _clock(3, "end"))
+    rec.stop()
+    res = analyze(path)
+    g = res["gaps"][K.leader_state]
+    assert g["missing_ticks"] == 6 + 31 + 6 + 3 and g["duplicates"] == 0 and g["out_of_order"] == 0
+    assert g["jumps"] == [{"episode": 0, "after": 24, "before": 31, "missing": 6},
+                          {"episode": 1, "after": -1, "before": 31, "missing": 31},
+                          {"episode": 2, "after": -1, "before": 6, "missing": 6},
+                          {"episode": 3, "after": 3, "before": 7, "missing": 3}]
+    a = res["gaps"][K.ack("f1")]  # a follower absent from a whole episode owes it nothing
+    assert a["missing_ticks"] == 6 + 6 + 3 and a["duplicates"] == 0
+    assert "tick 24 -> 31 (6 missing)" in format_report(res)
+
+
+def test_rates_are_intervals_per_second_and_nodes_are_who_sent(tmp_path):
+    """Eleven messages 0.1 s apart are 10 Hz; a leader and an evaluator started without --node
+    (``<role>-<pid>``) get the messages of the keys of their role, and a message that names its
+    node is counted for it."""
+    path = tmp_path / "nodes.mcap"
+    rec = recmod.Recorder(RUN, path, None, flush_interval=None)
+    rec.start()
+    for k in range(11):
+        rec.feed(K.leader_state, encode("leader_state", RUN, **leader_fields(k)), T0 + k * 100_000_000)
+    for name, role in (("leader-4242", "leader"), ("evaluator-77", "evaluator")):
+        rec.feed(K.status(name), encode("status", RUN, node=name, role=role, pid=1, state="running", counters={},
+                                        time=1.0), T0 + 2_000_000_000)
+    rec.feed(K.gamma, encode("gamma", RUN, node="evaluator-77", **GAMMA[0]), T0 + 3_000_000_000)
+    rec.feed(K.leader_transition, encode("transition", RUN, **{**transition_fields(0), "node": "leader-4242"}),
+             T0 + 3_000_000_001)
+    rec.stop()
+    res = analyze(path)
+    assert res["topics"][K.leader_state]["rate_hz"] == pytest.approx(10.0)
+    assert res["nodes"] == {"leader-4242": 11 + 1 + 1, "evaluator-77": 1 + 1}
+    assert res["topics"][K.leader_state]["node"] == "leader-4242" and res["topics"][K.gamma]["node"] == "evaluator-77"
+
+
+def test_short_and_foreign_files(tmp_path):
+    """A file shorter than the magic is a truncated recording only if it starts like one; JSON
+    that is not an object, or fields of the wrong type, are undecodable or no tick stream, not a crash."""
+    from mcap.writer import Writer
+
+    (tmp_path / "hello.mcap").write_bytes(b"hello")
+    with pytest.raises(ValueError, match="not an MCAP file"):
+        read_recording(tmp_path / "hello.mcap")
+    (tmp_path / "empty.mcap").write_bytes(b"")
+    assert read_recording(tmp_path / "empty.mcap").truncated
+    (tmp_path / "begun.mcap").write_bytes(b"\x89MC")
+    assert read_recording(tmp_path / "begun.mcap").truncated
+    with open(tmp_path / "foreign.mcap", "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("x", "jsonschema", b"{}")
+        w.add_message(w.register_channel("/numbers", "json", sid), log_time=1, publish_time=1, data=b"[1, 2, 3]")
+        w.add_message(w.register_channel("/pose", "json", sid), log_time=2, publish_time=2,
+                      data=b'{"episode": [0], "tick": 1}')
+        w.finish()
+    rec = read_recording(tmp_path / "foreign.mcap")
+    assert rec.topics["/numbers"].undecodable == 1 and rec.topics["/numbers"].messages == []
+    res = analyze(rec)
+    assert "missing_ticks" not in res["gaps"]["/pose"] and res["topics"]["/pose"]["count"] == 1
