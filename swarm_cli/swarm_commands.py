@@ -136,7 +136,16 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
                    baseline=baseline, out=out_dir, recorder=not no_recorder, evaluator=not no_evaluator, faults=faults,
                    staleness=staleness, deadline=deadline, zenoh_config=zenoh_config, wire=wire,
                    restart=restart)
-    summary = launch(cfg, progress)
+    from .swarm_up import LaunchError, check_out
+
+    try:
+        check_out(cfg)
+    except LaunchError as exc:
+        raise click.BadParameter(str(exc), param_hint="--run / --out") from None
+    try:
+        summary = launch(cfg, progress)
+    except LaunchError as exc:  # the run folder could not be made: nothing was started
+        raise click.UsageError(str(exc)) from None
     curve = summary.get("curve") or []
     if curve:
         click.echo("learning curve (episode: Γ_Ave):")
@@ -150,6 +159,9 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
         emit_json(summary)
     if summary.get("interrupted"):
         sys.exit(130)
+    if summary.get("failed"):
+        click.echo(f"swarm up: the run failed: {summary['failed']}", err=True)
+        sys.exit(1)
 
 
 @click.command()

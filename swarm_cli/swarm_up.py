@@ -63,6 +63,8 @@ class Proc:
     log: Path
     cmd: list[str] = field(default_factory=list)
     restarts: int = 0
+    started: float = field(default_factory=time.monotonic)
+    """When its process was last started (``time.monotonic``)."""
 
 
 RESTART_ARGS = {"leader": ["--resume"], "recorder": ["--new-file"]}
@@ -84,6 +86,7 @@ def _restart(p: Proc, env: dict[str, str], say) -> None:
     p.cmd = [*p.cmd, *extra]
     with open(p.log, "a") as fh:
         fh.write(f"\n--- swarm up: exit code {code}; restart {p.restarts} ---\n")
+    p.started = time.monotonic()
     p.popen = _spawn(p.cmd, p.log, env, append=True)
     say(f"  {p.name} exited with code {code}: restarted ({p.restarts}), pid {p.popen.pid}")
 
@@ -125,13 +128,79 @@ def _node_cmd(role: str, args: list[str]) -> list[str]:
     return [sys.executable, "-m", "swarm_cli.main", "node", role, *args]
 
 
+class _Signals:
+    """SIGINT and SIGTERM as KeyboardInterrupt in the launcher's main thread, once: never inside
+    a critical section (a node being spawned and booked, the table being created, the cleanup),
+    where a signal is held until the section ends, and never a second time, so that the cleanup
+    after the first one runs to its end (every node stopped, the segment removed, the summary
+    written) whatever signals follow. Handlers are installed even when the launcher was started
+    with SIGINT ignored, as a background job of a non-interactive shell is."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.critical = 0
+        self.held = False
+        self.raised = False
+        self.old: dict = {}
+
+    def install(self) -> None:
+        self.old = {sig: signal.signal(sig, self._handler) for sig in self.SIGNALS}
+
+    def restore(self) -> None:
+        for sig, h in self.old.items():
+            signal.signal(sig, h)
+
+    def _handler(self, signum, frame) -> None:  # noqa: ARG002
+        if self.raised:
+            return  # the swarm is being stopped already
+        if self.critical:
+            self.held = True
+            return
+        self.raised = True
+        raise KeyboardInterrupt
+
+    def enter(self) -> None:
+        self.critical += 1
+
+    def leave(self) -> None:
+        self.critical -= 1
+        if not self.critical and self.held and not self.raised:
+            self.held = False
+            self.raised = True
+            raise KeyboardInterrupt
+
+
+class LaunchError(ValueError):
+    """A swarm that cannot be launched as asked; nothing was started."""
+
+
+def check_out(cfg: UpConfig) -> None:
+    """Refuse, before anything starts, a run folder that cannot be made or that holds a run
+    already (its recording, logs and summary would be overwritten): :class:`LaunchError`."""
+    if not cfg.run:
+        return  # a fresh random id
+    folder = cfg.out / cfg.run
+    if folder.exists() and not folder.is_dir():
+        raise LaunchError(f"{folder} exists and is not a folder")
+    if folder.is_dir():
+        taken = [p.name for p in (folder / "summary.json", folder / f"{cfg.run}.mcap") if p.exists()]
+        if taken:
+            raise LaunchError(f"{folder} holds run {cfg.run} already ({', '.join(taken)}): choose another --run or "
+                             "--out, or remove it")
+
+
 def launch(cfg: UpConfig, say) -> dict[str, Any]:
     from shared.qtable import SharedQTable
     from shared.session import free_port
 
+    check_out(cfg)
     run = cfg.run or uuid.uuid4().hex[:10]
     out = cfg.out / run
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise LaunchError(f"cannot make the run folder {out}: {exc.strerror or exc}") from None
     port = free_port()
     proto = "tcp"
     if cfg.zenoh_config is not None:  # the file's protocol (tls, ...), on loopback, with our ports
@@ -140,7 +209,6 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
         proto = config_protocol(cfg.zenoh_config)
     endpoint = f"{proto}/127.0.0.1:{port}"
     table_name = f"flocking-{run}"
-    table = SharedQTable.create(table_name, run_id=run)
     # every node: the run, the Zenoh config file (used unchanged but for the endpoints given
     # here), the fault configuration (applied where each node receives; the recorder never is)
     common = ["--run", run, *(["--zenoh-config", str(cfg.zenoh_config), "--zenoh-mode", "peer"] if cfg.zenoh_config
@@ -176,51 +244,71 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
                    str(cfg.stride if cfg.evaluator else 0)]
     if cfg.plan_barrier and cfg.planner:
         leader_args.append("--plan-barrier")
-    # Ctrl-C and SIGTERM stop the swarm cleanly, even when the launcher was started with SIGINT
-    # ignored (as a background job of a non-interactive shell is)
-    def _interrupt(signum, frame):  # noqa: ARG001
-        raise KeyboardInterrupt
-
-    old_handlers = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     procs: list[Proc] = []
     summary: dict[str, Any] = {"run": run, "table": table_name, "endpoint": endpoint, "recording": str(rec_path),
                                "out": str(out)}
     t0 = time.perf_counter()
     stopped_by_user = False
     env = node_env(cfg, os.environ)
+    table = None
+    watched: dict[str, Any] = {"gammas": {}, "failed": None}
+    signals = _Signals()  # Ctrl-C and SIGTERM stop the swarm cleanly
+    signals.install()
     try:
+        signals.enter()
+        table = SharedQTable.create(table_name, run_id=run)
+        signals.leave()
         # the leader listens; start it first so the others have an endpoint to connect to
         for role, name, args in [("leader", "leader", leader_args), *specs]:
             log = out / f"{name}.log"
             cmd = _node_cmd(role, args + cfg.extra.get(role, []))
+            signals.enter()  # a node spawned is a node booked, to be stopped
             procs.append(Proc(role, name, _spawn(cmd, log, env), log, cmd))
+            signals.leave()
             if role == "leader":
                 time.sleep(0.5)
         say(f"swarm {run}: {len(procs)} processes; leader on {endpoint}; table {table_name}; logs in {out}")
-        _watch(run, endpoint, procs, cfg, say, env)
+        _watch(run, endpoint, procs, cfg, say, env, watched)
+        signals.enter()
     except KeyboardInterrupt:
         stopped_by_user = True
         say("interrupted: stopping every node")
     finally:
+        signals.enter()  # the cleanup runs to its end
         _stop_all(procs, grace=5.0 if not stopped_by_user else 2.0)
         summary["pids"] = {p.name: p.popen.pid for p in procs}
         summary["exit_codes"] = {p.name: p.popen.returncode for p in procs}
         summary["restarts"] = {p.name: p.restarts for p in procs}
         summary["node_summaries"] = {p.name: _last_json(p.log) for p in procs}
-        summary["final_table"] = str(_save_final(table, out, run, cfg))
-        table.close()
-        table.unlink()
-        for sig, h in old_handlers.items():
-            signal.signal(sig, h)
+        if table is not None:
+            try:
+                summary["final_table"] = str(_save_final(table, out, run, cfg))
+            finally:
+                table.close()
+                table.unlink()
+        signals.restore()
         summary["seconds"] = time.perf_counter() - t0
         summary["interrupted"] = stopped_by_user
+        if watched["failed"]:
+            summary["failed"] = watched["failed"]
     ev = summary["node_summaries"].get("evaluator") or {}
-    summary["curve"] = ev.get("curve", [])
+    summary["curve"] = merged_curve(watched["gammas"], ev.get("curve") or [])
     summary["leader"] = summary["node_summaries"].get("leader")
     if summary["curve"]:
         summary["plots"] = {"learning_curve": curve_plot(summary["curve"], ev.get("baseline"), out, run, cfg, say)}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def merged_curve(live: dict[int, dict], final: list[dict]) -> list[dict]:
+    """The learning curve of the run: what the evaluator reports in its summary, completed by the
+    Γ messages the launcher saw published live (by episode; the evaluator's own points win), so
+    that an evaluator that crashed, or was restarted in the middle of the run, costs nothing of
+    what it had published."""
+    by_ep = {int(p["episode"]): {k: p[k] for k in ("episode", "gamma_ave", "sigma", "n") if k in p}
+             for p in live.values()}
+    by_ep.update({int(p["episode"]): p for p in final})
+    return [by_ep[e] for e in sorted(by_ep)]
 
 
 def curve_plot(curve: list[dict], baseline: dict | None, out: Path, run: str, cfg: UpConfig, say) -> str | None:
@@ -244,9 +332,16 @@ def curve_plot(curve: list[dict], baseline: dict | None, out: Path, run: str, cf
         return None
 
 
-def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say, env: dict[str, str]) -> None:
+def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say, env: dict[str, str],
+           watched: dict[str, Any]) -> None:
     """Print a live summary until the leader ends the run, then let the others finish. While the
-    run lasts, a node that exits with an error is restarted, up to ``cfg.restart`` times."""
+    run lasts, a node that exits with an error is restarted, up to ``cfg.restart`` times.
+
+    Fills ``watched``: ``gammas`` (episode → the Γ message last seen for it) and ``failed`` (why
+    the run failed: its leader exited with an error and could not be restarted, after which the
+    others are stopped within a few seconds). After the run's 'done', an evaluator or recorder
+    whose liveliness token appeared only after it (restarted too late to hear it) is stopped at
+    once instead of being waited for."""
     import zenoh
 
     from shared.keys import Keys
@@ -272,14 +367,28 @@ def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say, env: 
     proto = endpoint.split("/", 1)[0]
     spec = SessionSpec(listen=(f"{proto}/127.0.0.1:0",), connect=(endpoint,), config_file=cfg.zenoh_config,
                        override=("mode", "listen", "connect"))
+    came: dict[str, float] = {}  # node name -> when its liveliness token last appeared (launcher's clock)
+
+    def on_alive(s):
+        if s.kind == zenoh.SampleKind.PUT:
+            came[str(s.key_expr).rsplit("/", 1)[-1]] = time.monotonic()
+
     with zenoh.open(build_config(spec)) as session:
-        subs = [session.declare_subscriber(keys.gamma, on_gamma), session.declare_subscriber(keys.clock, on_clock)]
+        subs = [session.declare_subscriber(keys.gamma, on_gamma), session.declare_subscriber(keys.clock, on_clock),
+                session.liveliness().declare_subscriber(f"{keys.base}/alive/**", on_alive, history=True)]
+        t_done: float | None = None
         last_gamma = None
         warned: set[str] = set()
         ended = False  # the leader's 'done' went out: the run is over and nothing is restarted
         while True:
             lead_due, _, _ = restart_due(procs, ended, cfg.restart)
             if lead_due is False:
+                code = leader.popen.returncode
+                if code != 0 and not ended:
+                    watched["failed"] = f"the leader exited with code {code} before the end of the run" + (
+                        f" ({leader.restarts} restarts)" if leader.restarts else
+                        " (swarm up --restart N restarts it)")
+                    say(f"  {watched['failed']}; see {leader.log}: stopping the swarm")
                 break  # the run has ended (or its leader cannot be restarted)
             if lead_due:
                 _restart(leader, env, say)
@@ -288,8 +397,10 @@ def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say, env: 
                 kind, m = events.pop(0)
                 if kind == "clock" and m["phase"] == "done":
                     ended = True
+                    t_done = time.monotonic() if t_done is None else t_done
                 if kind == "gamma":
                     last_gamma = m
+                    watched["gammas"][m["episode"]] = m
                     say(f"  episode {m['episode']:4d}  Γ_Ave {m['gamma_ave']:9.3f}  σ {m['sigma']:8.3f}")
                 elif m["phase"] == "end" and (m["episode"] + 1) % max(1, cfg.episodes // 10) == 0:
                     g = f"  (last Γ_Ave {last_gamma['gamma_ave']:.3f})" if last_gamma else ""
@@ -306,8 +417,17 @@ def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say, env: 
         # after the leader: the evaluator's last evaluation and the recorder's footer; the other
         # nodes end on the clock's 'done' (or, when faults may have lost it, once the leader is
         # gone), and are given a little while to do so before they are stopped
-        t_end = time.time() + 120
-        t_others = time.time() + 15
+        if t_done is None:  # the leader has gone: its 'done' is out, or will never be
+            t_done = time.monotonic()
+        t_end = time.time() + (5 if watched["failed"] else 120)
+        t_others = time.time() + (5 if watched["failed"] else 15)
+        stopped: set[str] = set()
+
+        def missed_done(p: Proc) -> bool:
+            """An evaluator or recorder restarted too late to hear the run's 'done': its liveliness
+            token (declared once its subscriptions are in place) had not come back by then."""
+            token = came.get(p.name, -1.0)
+            return p.restarts > 0 and (token < p.started or token > t_done)
 
         def waiting(p: Proc) -> bool:
             return p.popen.poll() is None and (p.role in ("evaluator", "recorder") or time.time() < t_others)
@@ -316,8 +436,19 @@ def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say, env: 
             time.sleep(0.2)
             while events:
                 kind, m = events.pop(0)
+                if kind == "clock" and m["phase"] == "done":
+                    t_done = min(t_done, time.monotonic())
                 if kind == "gamma":
+                    watched["gammas"][m["episode"]] = m
                     say(f"  final (episode {m['episode']})  Γ_Ave {m['gamma_ave']:9.3f}  σ {m['sigma']:8.3f}")
+            for p in procs:
+                if p.name not in stopped and p.popen.poll() is None and missed_done(p):
+                    stopped.add(p.name)
+                    say(f"  {p.name} came back after the run's end and cannot hear it: stopped")
+                    try:
+                        os.killpg(p.popen.pid, signal.SIGTERM)
+                    except ProcessLookupError:
+                        pass
         for s in subs:
             s.undeclare()
 

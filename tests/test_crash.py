@@ -540,3 +540,135 @@ def test_swarm_up_gives_its_nodes_time_for_a_restarted_leader():
     assert node_env(UpConfig(restart=1), {"FLOCK_LEADER_GRACE": "7"})["FLOCK_LEADER_GRACE"] == "7"
     env = node_env(UpConfig(wire="json"), {"PATH": "/bin"})
     assert env["FLOCK_WIRE"] == "json" and env["PATH"] == "/bin" and env["PYTHONUNBUFFERED"] == "1"
+
+
+# --- swarm up when its leader dies, when an evaluator comes back too late, on repeated signals ---
+def _up(run: str, tmp: Path, *extra: str) -> tuple[subprocess.Popen, list[str]]:
+    """``swarm up`` in the background; its standard error is collected line by line."""
+    cmd = [sys.executable, "-m", "swarm_cli.main", "up", "--followers", "2", "--planner-agents", "0", "--no-recorder",
+           "--run", run, "--out", str(tmp), "--json", *extra]
+    up = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    up.reader = threading.Thread(target=lambda: lines.extend(up.stderr), daemon=True)  # type: ignore[attr-defined]
+    up.reader.start()  # type: ignore[attr-defined]
+    return up, lines
+
+
+def _finish(up: subprocess.Popen, timeout: float) -> str:
+    """Its standard output once it has ended (stopped after ``timeout`` s), all of its standard error read."""
+    out: list[str] = []
+    th = threading.Thread(target=lambda: out.append(up.stdout.read()), daemon=True)
+    th.start()
+    try:
+        up.wait(timeout)
+    except subprocess.TimeoutExpired:
+        up.send_signal(signal.SIGTERM)
+        try:
+            up.wait(30)
+        except subprocess.TimeoutExpired:
+            up.kill()
+    th.join(30)
+    up.reader.join(30)  # type: ignore[attr-defined]
+    return out[0] if out else ""
+
+
+def test_swarm_up_fails_fast_when_its_leader_dies_with_no_restart_left(tmp_path):
+    """The leader killed mid-run without --restart: swarm up says so, stops the others within
+    seconds (they would wait for the leader's 'done' for ever), keeps the curve published so far,
+    and exits 1; nothing is left behind."""
+    run = f"sld{os.getpid()}"
+    up, lines = _up(run, tmp_path, "--episodes", "200", "--clock", "realtime", "--speed", "40")
+    _wait(lambda: any("episode    3  Γ_Ave" in ln for ln in lines), 120, "episode 3's Γ")
+    t_kill = time.time()
+    os.kill(pid_of(run, "leader"), signal.SIGKILL)
+    out = _finish(up, 90)
+    took = time.time() - t_kill
+    assert up.returncode == 1, "".join(lines)[-3000:]
+    assert took < 40, f"swarm up took {took:.0f} s to end after its leader died"
+    s = json.loads(out.strip().splitlines()[-1])
+    assert "leader exited with code -9" in s["failed"] and s["exit_codes"]["leader"] == -9
+    assert {0, 1, 2, 3} <= {p["episode"] for p in s["curve"]}
+    assert any("the run failed" in ln for ln in lines)
+    assert not list_segments(f"flocking-{run}") and not procs_of(run)
+
+
+def test_an_evaluator_restarted_after_the_runs_end_is_not_waited_for(tmp_path):
+    """The evaluator killed near the end with --restart 1: its successor comes up after the run's
+    'done' (or just before it); either way swarm up ends in seconds, not after its two-minute wait,
+    and the summary's curve still holds what the first evaluator published."""
+    run, episodes = f"sev{os.getpid()}", 30
+    # 200 ticks/s: the last 8 episodes take 1.2 s (the launcher sees a crash within 0.2 s and restarts
+    # it), and a restarted evaluator needs seconds to come up
+    up, lines = _up(run, tmp_path, "--episodes", str(episodes), "--clock", "realtime", "--speed", "200",
+                    "--restart", "1")
+    _wait(lambda: any(f"episode   {episodes - 8}  Γ_Ave" in ln for ln in lines), 120, "the last episodes' Γ")
+    t_kill = time.time()
+    os.kill(pid_of(run, "evaluator"), signal.SIGKILL)
+    out = _finish(up, 200)
+    took = time.time() - t_kill
+    assert up.returncode == 0, "".join(lines)[-3000:]
+    assert took < 60, f"swarm up took {took:.0f} s to end after the evaluator's restart"
+    s = json.loads(out.strip().splitlines()[-1])
+    assert s["restarts"]["evaluator"] == 1
+    assert set(range(episodes - 7)) <= {p["episode"] for p in s["curve"]}
+    assert not list_segments(f"flocking-{run}") and not procs_of(run)
+
+
+def test_swarm_up_stops_cleanly_on_repeated_signals(tmp_path):
+    """Two SIGTERMs 50 ms apart, then a SIGINT: the cleanup after the first runs to its end
+    (every node stopped, the segment removed, the summary written) and swarm up exits 130."""
+    run = f"ssg{os.getpid()}"
+    up, lines = _up(run, tmp_path, "--episodes", "500")
+    _wait(lambda: any("Γ_Ave" in ln for ln in lines), 120, "the first Γ")
+    for sig in (signal.SIGTERM, signal.SIGTERM, signal.SIGINT):
+        up.send_signal(sig)
+        time.sleep(0.05)
+    _finish(up, 60)
+    assert up.returncode == 130, "".join(lines)[-3000:]
+    s = json.loads((tmp_path / run / "summary.json").read_text())
+    assert s["interrupted"] is True and (tmp_path / run / "final_q.npz").is_file()
+    assert not list_segments(f"flocking-{run}") and not procs_of(run)
+
+
+def test_signals_in_a_critical_section_are_held_and_raised_once(monkeypatch):
+    from swarm_cli.swarm_up import _Signals
+
+    sig = _Signals()
+    sig.install()
+    try:
+        sig.enter()
+        os.kill(os.getpid(), signal.SIGTERM)  # held: a node being booked is not lost
+        time.sleep(0.01)
+        with pytest.raises(KeyboardInterrupt):
+            sig.leave()
+        os.kill(os.getpid(), signal.SIGINT)  # the swarm is being stopped already: nothing more is raised
+        time.sleep(0.01)
+    finally:
+        sig.restore()
+    fresh = _Signals()
+    fresh.install()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.1)
+    finally:
+        fresh.restore()
+
+
+def test_swarm_up_refuses_a_run_folder_in_use_before_anything_starts(tmp_path):
+    from swarm_cli.swarm_up import LaunchError, UpConfig, check_out
+
+    (tmp_path / "r1").mkdir()
+    (tmp_path / "r1" / "summary.json").write_text("{}")
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(LaunchError, match="holds run r1 already"):
+        check_out(UpConfig(run="r1", out=tmp_path))
+    with pytest.raises(LaunchError, match="not a folder"):
+        check_out(UpConfig(run="afile", out=tmp_path))
+    check_out(UpConfig(run="r2", out=tmp_path))  # a new run: fine
+    for argv, msg in ((["--run", "r1", "--out", str(tmp_path)], "holds run r1 already"),
+                      (["--run", "r3", "--out", str(tmp_path / "afile" / "sub")], "cannot make the run folder")):
+        res = subprocess.run([sys.executable, "-m", "swarm_cli.main", "up", "--episodes", "1", *argv],
+                             capture_output=True, text=True, timeout=60)
+        assert res.returncode == 2 and msg in res.stderr and "Traceback" not in res.stderr, res.stderr
+    assert (tmp_path / "r1" / "summary.json").read_text() == "{}"
