@@ -21,6 +21,7 @@ import threading
 import time
 from pathlib import Path
 
+from swarm.grid import Q_SHAPE
 from swarm.params import model_by_name
 from swarm.trainer import LEADER, LearnerConfig, Trainer
 
@@ -143,6 +144,8 @@ def open_table(name: str, run: str, *, create: bool, resume: bool, checkpoint: s
             raise SystemExit(f"--resume: cannot restore from {checkpoint}: {exc}") from None
         if ck.run_id != run:
             raise SystemExit(f"--resume: checkpoint {checkpoint} is from run {ck.run_id!r}, not {run!r}")
+        if ck.shape != Q_SHAPE:
+            raise SystemExit(f"--resume: checkpoint {checkpoint} holds a table of shape {ck.shape}, not {Q_SHAPE}")
         table = SharedQTable.create(name, run_id=run, init=ck.q)
         table.episode = ck.episode
         return table, ck.episode, "restored"
@@ -375,7 +378,12 @@ def run_from_args(args: argparse.Namespace) -> int:
     def checkpoint() -> None:
         if args.checkpoint and table is not None:
             t = time.perf_counter()
-            table.checkpoint(args.checkpoint)
+            try:
+                table.checkpoint(args.checkpoint)
+            except ValueError as exc:  # a table that could not be restored: the last good checkpoint stays
+                node.counters["checkpoint_refused"] += 1
+                print(f"[leader] {exc}; {args.checkpoint} is left as it was", file=sys.stderr)
+                return
             node.counters["checkpoints"] += 1
             node.counters["checkpoint_seconds"] += time.perf_counter() - t
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,7 +48,12 @@ def _fsync_dir(d: Path) -> None:
 
 
 def write_checkpoint(path: Path, q: np.ndarray, run_id: str, episode: int) -> Path:
-    """Write ``q`` with its run id and episode to ``path`` atomically (module docstring)."""
+    """Write ``q`` with its run id and episode to ``path`` atomically (module docstring).
+
+    A table holding NaN or inf is refused (ValueError) before anything is written: it could not be
+    restored, and it would replace the last checkpoint that can."""
+    if not np.isfinite(q).all():
+        raise ValueError(f"not writing checkpoint {path}: the table holds non-finite values (NaN or inf)")
     path = path.absolute()
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -76,18 +82,28 @@ def write_checkpoint(path: Path, q: np.ndarray, run_id: str, episode: int) -> Pa
 def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
     """Read and validate a checkpoint written by :meth:`SharedQTable.checkpoint` (no pickle).
 
-    Raises ValueError if a field is missing, the dtype is not float32, the stored shape does not
-    match the array, or the table holds NaN/inf.
+    Raises ValueError if the file is not a readable checkpoint (truncated, corrupt, not an .npz),
+    a field is missing or malformed, the dtype is not float32, the stored shape does not match the
+    array, or the table holds NaN/inf; OSError if it cannot be read at all.
     """
-    with np.load(path, allow_pickle=False) as z:
+    try:
+        z = np.load(path, allow_pickle=False)
+    except (zipfile.BadZipFile, EOFError, ValueError) as exc:
+        raise ValueError(f"checkpoint {path} is unreadable: {exc}") from None
+    if not isinstance(z, np.lib.npyio.NpzFile):
+        raise ValueError(f"checkpoint {path} is not an .npz archive of a table")
+    with z:
         missing = {"q", "run_id", "episode", "shape"} - set(z.files)
         if missing:
             raise ValueError(f"checkpoint {path} lacks {sorted(missing)}")
-        q = z["q"]
-        run_id = str(z["run_id"][()])
-        episode = int(z["episode"][()])
-        shape = tuple(int(n) for n in z["shape"])
-        version = int(z["version"][()]) if "version" in z.files else LAYOUT_VERSION
+        try:
+            q = z["q"]
+            run_id = str(z["run_id"][()])
+            episode = int(z["episode"][()])
+            shape = tuple(int(n) for n in z["shape"])
+            version = int(z["version"][()]) if "version" in z.files else LAYOUT_VERSION
+        except (zipfile.BadZipFile, EOFError, TypeError, KeyError, IndexError, ValueError, OverflowError) as exc:
+            raise ValueError(f"checkpoint {path} is unreadable: {type(exc).__name__}: {exc}") from None
     if q.dtype != np.float32:
         raise ValueError(f"checkpoint {path} holds a {q.dtype} table, not float32")
     if q.shape != shape:

@@ -332,7 +332,8 @@ class SharedQTable:
         init_arr = None
         if init is not None:
             init_arr = np.asarray(init, dtype=np.float32)
-            np.broadcast_shapes(init_arr.shape, shape)  # raises ValueError if it does not fit
+            if np.broadcast_shapes(init_arr.shape, shape) != shape:  # (raises ValueError if they do not combine)
+                raise ValueError(f"init of shape {init_arr.shape} does not fit a table of shape {shape}")
             if not np.isfinite(init_arr).all():
                 raise ValueError("init must be finite")
         size = DATA_OFFSET + 4 * math.prod(shape)
@@ -343,19 +344,24 @@ class SharedQTable:
                 f"shared-memory segment {name!r} already exists ({SHM_DIR / name}): attach to it, or remove "
                 "a stale one with `swarm clean`"
             ) from None
+        q = None
         try:
             os.fchmod(shm._fd, 0o600)  # exactly 0600, whatever the umask removed
             if init_arr is not None:  # ftruncate already zero-filled the table
                 q = _table_flat(shm, shape).reshape(shape)
                 q[...] = init_arr
-                del q
+                q = None
             header = _pack_header(shape, rid, os.getpid(), time.time())
             shm.buf[8 : len(header)] = header[8:]
             shm.buf[0:8] = header[:8]  # magic last: attachers reject a half-written header
             self = cls(shm, read_header(shm.buf, shm.size), owner=True, writer=True)
         except BaseException:
-            shm.close()
-            _shm_unlink(name)
+            q = None  # a view of the mapping would keep it from closing
+            try:
+                shm.close()
+            except BufferError:  # still exported somewhere: the unlink below matters more
+                pass
+            _shm_unlink(name)  # never leave a half-made segment behind
             raise
         return self
 

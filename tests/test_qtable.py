@@ -620,3 +620,82 @@ def test_list_segments_and_clean_stale(tmp_path):
         for h in handles:
             h.close()
         _remove(live, dead, foreign, other)
+
+
+def test_an_init_that_does_not_fit_is_a_clear_error_and_leaves_no_segment():
+    """An init that broadcasts with the shape but not to it ((2, 3) for (3,)) used to fail while
+    being copied, and the failed close then hid the error and kept the half-made segment."""
+    name = _name("-init")
+    try:
+        with pytest.raises(ValueError, match=r"does not fit a table of shape \(3,\)"):
+            SharedQTable.create(name, "r", shape=(3,), init=np.zeros((2, 3)))
+        assert not _exists(name)
+        t = SharedQTable.create(name, "r", shape=SMALL, init=np.arange(5, dtype=np.float32))  # broadcast: fine
+        assert t.q[2, 3].tolist() == [0, 1, 2, 3, 4]
+        t.close()
+        t.unlink()
+    finally:
+        _remove(name)
+
+
+def test_unreadable_checkpoints_are_a_clear_error(tmp_path):
+    import zipfile
+
+    good = tmp_path / "good.npz"
+    name = _name("-ck")
+    t = SharedQTable.create(name, "r", shape=SMALL)
+    try:
+        t.q[1, 1, 1] = 2.5
+        t.checkpoint(good)
+    finally:
+        t.close()
+        t.unlink()
+    data = good.read_bytes()
+    (tmp_path / "trunc.npz").write_bytes(data[: len(data) // 2])
+    (tmp_path / "empty.npz").write_bytes(b"")
+    np.save(tmp_path / "plain.npy", np.zeros(3, np.float32))
+    (tmp_path / "plain.npy").rename(tmp_path / "plain.npz")
+    np.savez(tmp_path / "scalar.npz", q=np.zeros(3, np.float32), run_id=np.array("r"), episode=np.array(1),
+             shape=np.array(3))
+    i = data.index(b"\x93NUMPY")  # flip a byte of the stored table: the zip's CRC no longer holds
+    (tmp_path / "crc.npz").write_bytes(data[:i + 200] + bytes([data[i + 200] ^ 0xFF]) + data[i + 201:])
+    assert zipfile.is_zipfile(tmp_path / "crc.npz")
+    for bad in ("trunc", "empty", "plain", "scalar", "crc"):
+        with pytest.raises(ValueError, match="checkpoint"):
+            load_checkpoint(tmp_path / f"{bad}.npz")
+    assert load_checkpoint(good).q[1, 1, 1] == 2.5
+
+
+def test_a_table_with_nan_is_not_checkpointed_and_the_last_good_one_stays(tmp_path):
+    ck = tmp_path / "ck.npz"
+    name = _name("-nan")
+    t = SharedQTable.create(name, "r", shape=SMALL)
+    try:
+        t.episode = 3
+        t.checkpoint(ck)
+        t.q[0, 0, 0] = np.nan
+        t.episode = 4
+        with pytest.raises(ValueError, match="non-finite"):
+            t.checkpoint(ck)
+    finally:
+        t.close()
+        t.unlink()
+    assert load_checkpoint(ck).episode == 3 and not list(tmp_path.glob(".ck.npz.*.tmp"))
+
+
+def test_the_leader_refuses_an_unreadable_or_misshapen_checkpoint(tmp_path):
+    from nodes.leader import open_table
+    from shared.checkpoint import write_checkpoint
+
+    run = f"rck{os.getpid()}"
+    name = f"flocking-{run}"
+    small = write_checkpoint(tmp_path / "small.npz", np.array([1, 2, 3], np.float32), run, 42)
+    (tmp_path / "trunc.npz").write_bytes(small.read_bytes()[:40])
+    try:
+        with pytest.raises(SystemExit, match=r"holds a table of shape \(3,\)"):
+            open_table(name, run, create=False, resume=True, checkpoint=str(small))
+        with pytest.raises(SystemExit, match="cannot restore from"):
+            open_table(name, run, create=False, resume=True, checkpoint=str(tmp_path / "trunc.npz"))
+        assert not _exists(name)
+    finally:
+        _remove(name)
