@@ -381,6 +381,8 @@ class SharedQTable:
             shm = _open_shm(name, create=False)
         except FileNotFoundError:
             raise FileNotFoundError(f"no shared-memory Q-table named {name!r} ({SHM_DIR / name})") from None
+        except ValueError as e:  # an empty segment cannot even be mapped
+            raise ValueError(f"segment {name!r} ({SHM_DIR / name}) is not a Q-table: {e}") from None
         try:
             try:
                 header = read_header(shm.buf, shm.size)

@@ -210,6 +210,9 @@ def test_errors_bad_name_existing_missing_mismatch_foreign():
         os.close(fd)
         with pytest.raises(ValueError, match="bad magic"):
             SharedQTable.attach(foreign, shape=None)
+        os.truncate(SHM_DIR / foreign, 0)  # an empty segment: named in the error
+        with pytest.raises(ValueError, match=f"segment '{foreign}'.*is not a Q-table"):
+            SharedQTable.attach(foreign, shape=None)
     finally:
         if t is not None:
             t.close()
