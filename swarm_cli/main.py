@@ -262,7 +262,7 @@ def train(algorithm, alpha, model_name, followers, planner_agents, planner_budge
     from swarm.trainer import LearnerConfig, episodes_to_benchmark, set_threads
 
     from .storage import load_q
-    from .training import StopFlag, save_result
+    from .training import StopFlag, check_writable, rescue_path, save_result
     from .training import train as run_training
 
     model = build_model(model_name, substeps)
@@ -282,8 +282,10 @@ def train(algorithm, alpha, model_name, followers, planner_agents, planner_budge
     except ValueError as exc:
         raise click.BadParameter(str(exc)) from None
     output = output or Path(f"{cfg.label.replace('(', '_').replace(')', '')}_{model.name}.npz")
-    if output.exists() and not force:
-        raise click.ClickException(f"{output} exists; pass --force to replace it")
+    try:
+        check_writable(output, force)  # before the training, not after it
+    except PolicyFileError as exc:
+        raise click.ClickException(str(exc)) from None
     q0 = None
     if init_path is not None:
         try:
@@ -304,8 +306,13 @@ def train(algorithm, alpha, model_name, followers, planner_agents, planner_budge
         res = run_training(model, cfg, ev, q0=q0, stride=stride, progress=progress, stop=stop)
     if res.interrupted:
         progress(f"  stopped after {res.episodes} episodes; saving what was learned")
-    save_result(output, model, cfg, res, ev, force=force, benchmark=bench,
-                extra={"init": str(init_path) if init_path else None})
+    extra = {"init": str(init_path) if init_path else None}
+    try:
+        save_result(output, model, cfg, res, ev, force=force, benchmark=bench, extra=extra)
+    except (PolicyFileError, OSError) as exc:  # e.g. the file appeared, or the disk filled, meanwhile
+        rescue = rescue_path(output)
+        save_result(rescue, model, cfg, res, ev, force=False, benchmark=bench, extra=extra)
+        raise click.ClickException(f"could not write {output} ({exc}); what was learned is in {rescue}") from None
     final = res.curve[-1]
     progress(f"wrote {output}: Γ_Ave {final['gamma_ave']:.3f} (σ {final['sigma']:.3f}) after {res.episodes} "
              f"episodes, {res.seconds:.0f} s")

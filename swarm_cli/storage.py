@@ -20,6 +20,8 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import zipfile
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -103,12 +105,14 @@ def _parse_selection(sel: str, labels: np.ndarray) -> list[int]:
         try:
             if "-" in part:
                 lo, hi = (int(x) for x in part.split("-", 1))
+                if hi < lo:
+                    raise ValueError
                 out.extend(range(lo, hi + 1))
             else:
                 out.append(int(part))
         except ValueError:
-            raise PolicyFileError(f"bad selection {sel!r}: use N, N-M, comma lists or 'all'") from None
-    return out
+            raise PolicyFileError(f"bad selection {sel!r}: use N, N-M (N <= M), comma lists or 'all'") from None
+    return list(dict.fromkeys(out))  # each policy once, in the order first named
 
 
 def split_address(address: str) -> tuple[Path, str | None]:
@@ -120,7 +124,7 @@ def split_address(address: str) -> tuple[Path, str | None]:
 
 def read_meta(path: Path) -> dict[str, Any]:
     path = Path(path)
-    with _open(path) as z:
+    with _reading(path) as z:
         return _meta(z, path)
 
 
@@ -129,38 +133,75 @@ def _open(path: Path):
     if not path.exists():
         raise PolicyFileError(f"no such policy file: {path}")
     try:
-        return np.load(path, allow_pickle=False)
+        z = np.load(path, allow_pickle=False)
     except Exception as exc:  # noqa: BLE001 - any unreadable file gets the same clear error
         raise PolicyFileError(f"{path} is not a readable policy file ({exc})") from None
+    if not isinstance(z, np.lib.npyio.NpzFile):  # a bare .npy array
+        raise PolicyFileError(f"{path} is not a policy file (an .npz archive with metadata)")
+    return z
+
+
+@contextmanager
+def _reading(path: Path):
+    """Open a policy file; anything malformed inside it is a PolicyFileError that names it."""
+    z = _open(path)
+    try:
+        yield z
+    except PolicyFileError:
+        raise
+    except (ValueError, KeyError, IndexError, TypeError, AttributeError, OSError, EOFError,
+            zipfile.BadZipFile) as exc:
+        raise PolicyFileError(f"{path} is not a usable policy file ({type(exc).__name__}: {exc})") from None
+    finally:
+        z.close()
 
 
 def _meta(z, path: Path) -> dict[str, Any]:
     if "meta" not in z.files:
         raise PolicyFileError(f"{path} has no metadata; not a policy file")
     meta = json.loads(str(z["meta"]))
-    if meta.get("format") != FORMAT:
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise PolicyFileError(f"{path} is not a {FORMAT} file")
-    if int(meta.get("version", -1)) > VERSION:
-        raise PolicyFileError(f"{path} has format version {meta.get('version')}; this program reads <= {VERSION}")
+    version = meta.get("version", -1)
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise PolicyFileError(f"{path} has a malformed format version {version!r}")
+    if version > VERSION:
+        raise PolicyFileError(f"{path} has format version {version}; this program reads <= {VERSION}")
     return meta
+
+
+def _q_of(z, path: Path) -> np.ndarray:
+    """The file's Q-table: real floating point, of the table's shape, finite."""
+    q = z["q"]
+    if q.dtype.kind != "f":
+        raise PolicyFileError(f"{path}: the Q-table is {q.dtype}, not floating point")
+    q = check_q(q).astype(np.float32)
+    if not np.isfinite(q).all():
+        raise PolicyFileError(f"{path}: the Q-table holds non-finite values")
+    return q
 
 
 def load_policies(address: str) -> list[Policy]:
     """Every policy an address names (``PATH``, ``PATH:N``, ``PATH:all``, ``PATH:1-10``)."""
     path, sel = split_address(address)
-    with _open(path) as z:
+    with _reading(path) as z:
         meta = _meta(z, path)
         if "q" in z.files:
             if sel is not None:
                 raise PolicyFileError(f"{path} holds a Q-table; it has no ':{sel}' selection")
-            q = check_q(z["q"])
+            q = _q_of(z, path)
             return [Policy(name=meta.get("name") or path.stem, actions=greedy(q), label=None, meta=meta)]
-        if "actions" not in z.files:
-            raise PolicyFileError(f"{path} holds neither 'actions' nor 'q'")
+        if "actions" not in z.files or "labels" not in z.files:
+            raise PolicyFileError(f"{path} holds neither 'actions' with their 'labels' nor 'q'")
         labels = z["labels"]
         actions = z["actions"]
         if actions.ndim != len(STATE_SHAPE) + 1 or actions.shape[1:] != STATE_SHAPE:
             raise PolicyFileError(f"{path}: actions have shape {actions.shape}, expected (k, *{STATE_SHAPE})")
+        if labels.ndim != 1 or labels.dtype.kind not in "iu" or len(labels) != len(actions) or not len(labels):
+            raise PolicyFileError(f"{path}: {len(actions)} action tables need as many integer labels, "
+                                  f"got {labels.dtype} of shape {labels.shape}")
+        if actions.dtype != np.uint8:
+            raise PolicyFileError(f"{path}: action tables must be uint8, got {actions.dtype}")
         if sel is None:
             if len(labels) != 1:
                 raise PolicyFileError(f"{path} holds {len(labels)} policies (labels {int(labels[0])}.."
@@ -193,11 +234,9 @@ def load_policy(address: str) -> Policy:
 def load_q(path: Path) -> tuple[np.ndarray, dict[str, Any]]:
     """The Q-table and metadata of a file written by :func:`save_q` (e.g. `swarm train`)."""
     path = Path(path)
-    with _open(path) as z:
+    with _reading(path) as z:
         meta = _meta(z, path)
         if "q" not in z.files:
             raise PolicyFileError(f"{path} holds no Q-table (only action tables); learners need a Q-table")
-        q = check_q(z["q"]).astype(np.float32)
-    if not np.isfinite(q).all():
-        raise PolicyFileError(f"{path}: the Q-table holds non-finite values")
+        q = _q_of(z, path)
     return q, meta

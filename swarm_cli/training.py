@@ -5,7 +5,9 @@ Shared by ``swarm train`` and ``swarm reproduce``.
 
 from __future__ import annotations
 
+import os
 import signal
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -17,7 +19,7 @@ import numpy as np
 from swarm.params import Model
 from swarm.trainer import EpisodeReport, LearnerConfig, Trainer, episodes_to_benchmark
 
-from .storage import save_q
+from .storage import PolicyFileError, save_q
 
 
 class StopFlag:
@@ -112,4 +114,46 @@ def result_meta(model: Model, cfg: LearnerConfig, res: TrainResult, evaluator, e
 
 def save_result(path: Path, model: Model, cfg: LearnerConfig, res: TrainResult, evaluator, force: bool = False,
                 extra: dict[str, Any] | None = None, benchmark: float | None = None) -> Path:
-    return save_q(path, res.q, result_meta(model, cfg, res, evaluator, extra, benchmark), force=force)
+    """Save what was learned, atomically; Ctrl-C is ignored while the file is written, so that a
+    second one (after the one that stopped the training) cannot throw the table away."""
+    meta = result_meta(model, cfg, res, evaluator, extra, benchmark)
+    try:
+        old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except ValueError:  # not in the main thread
+        old = None
+    try:
+        return save_q(path, res.q, meta, force=force)
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGINT, old)
+
+
+def check_writable(path: Path, force: bool) -> None:
+    """Before training: the output can be written (its folder made, a file created in it) and is
+    not there already unless ``force``; else PolicyFileError. Nothing is left behind."""
+    path = Path(path)
+    if path.exists() and not force:
+        raise PolicyFileError(f"{path} exists; pass --force to replace it")
+    if path.is_dir():
+        raise PolicyFileError(f"{path} is a folder")
+    for parent in path.parents:
+        if parent.exists() and not parent.is_dir():
+            raise PolicyFileError(f"cannot write {path}: {parent} is not a folder")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=path.parent)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as exc:
+        raise PolicyFileError(f"cannot write {path}: {exc.strerror or exc}") from None
+
+
+def rescue_path(path: Path) -> Path:
+    """Where what was learned goes when ``path`` cannot be written after all: beside it if that
+    folder takes files, else in the current folder, under a name that is not taken."""
+    path = Path(path)
+    name = f"{path.stem}.unsaved-{os.getpid()}.npz"
+    for folder in (path.parent, Path.cwd(), Path(tempfile.gettempdir())):
+        if folder.is_dir() and os.access(folder, os.W_OK):
+            return folder / name
+    return Path(tempfile.gettempdir()) / name

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -51,3 +52,108 @@ def test_a_bad_wire_in_the_environment_is_refused_before_anything_starts():
                        text=True, timeout=120, env={**os.environ, "FLOCK_WIRE": "pickle"})
     assert r.returncode == 2 and "FLOCK_WIRE" in r.stderr and "must be binary or json" in r.stderr, r.stderr
     assert "Traceback" not in r.stderr
+
+
+# --- policy files, and what swarm train does with its output ----------------------------------
+def _bad_policy_files(tmp):
+    """Malformed files, each with the words its error must hold."""
+    import json
+
+    import numpy as np
+
+    from swarm.grid import Q_SHAPE, STATE_SHAPE
+
+    meta = np.array(json.dumps({"format": "flocking-policy", "version": 1, "kind": "learned"}))
+    qdp = np.array(json.dumps({"format": "flocking-policy", "version": 1, "kind": "qdp"}))
+    one = np.ones((1, *STATE_SHAPE), np.uint8)
+    files = {
+        "wrongshape": ({"q": np.zeros((3, 3), np.float32), "meta": meta}, "must have shape"),
+        "badmeta": ({"q": np.zeros(1, np.float32), "meta": np.array("not json")}, "JSONDecodeError"),
+        "listmeta": ({"q": np.zeros(1, np.float32), "meta": np.array("[1, 2]")}, "is not a flocking-policy file"),
+        "badversion": ({"q": np.zeros(1, np.float32), "meta": np.array(json.dumps(
+            {"format": "flocking-policy", "version": "1.0"}))}, "malformed format version"),
+        "complexq": ({"q": np.zeros(Q_SHAPE, np.complex64), "meta": meta}, "not floating point"),
+        "nanq": ({"q": np.full(Q_SHAPE, np.nan, np.float32), "meta": meta}, "non-finite"),
+        "nolabels": ({"actions": one, "meta": qdp}, "with their 'labels'"),
+        "emptylabels": ({"actions": one[:0], "labels": np.zeros(0, np.int64), "meta": qdp}, "integer labels"),
+        "mismatch": ({"actions": one, "labels": np.array([1, 2]), "meta": qdp}, "integer labels"),
+        "int64actions": ({"actions": one.astype(np.int64), "labels": np.array([6]), "meta": qdp}, "must be uint8"),
+    }
+    out = {}
+    for name, (arrays, words) in files.items():
+        np.savez(tmp / f"{name}.npz", **arrays)
+        out[tmp / f"{name}.npz"] = words
+    np.save(tmp / "plain.npy", np.zeros(3))
+    out[tmp / "plain.npy"] = "not a policy file"
+    return out
+
+
+def test_malformed_policy_files_are_a_clear_error(tmp_path):
+    from swarm_cli.storage import PolicyFileError, load_policies, load_q
+
+    for path, words in _bad_policy_files(tmp_path).items():
+        load = load_q if path.stem in ("wrongshape", "complexq", "nanq", "badversion", "badmeta", "listmeta") \
+            else load_policies
+        with pytest.raises(PolicyFileError, match=words):
+            load(str(path))
+    r = subprocess.run([sys.executable, "-m", "swarm_cli.main", "evaluate", str(tmp_path / "nolabels.npz")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "with their 'labels'" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_selection_names_each_policy_once_and_refuses_a_reversed_range():
+    import numpy as np
+
+    from swarm_cli.storage import PolicyFileError, _parse_selection
+
+    labels = np.arange(1, 11)
+    assert _parse_selection("6,6,2-3,3", labels) == [6, 2, 3]
+    with pytest.raises(PolicyFileError, match="N <= M"):
+        _parse_selection("10-1", labels)
+
+
+def test_train_checks_its_output_before_it_trains(tmp_path):
+    (tmp_path / "afile").write_text("x")
+    for out, words in ((tmp_path / "afile" / "x.npz", "is not a folder"), (Path("/proc/x.npz"), "cannot write")):
+        r = subprocess.run([sys.executable, "-m", "swarm_cli.main", "train", "--episodes", "50", "--followers", "20",
+                            "-o", str(out)], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 1 and words in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert "episode" not in r.stderr  # refused before the training, not after it
+
+
+SAVE_WITH_SIGNALS = r'''
+import os, signal, sys
+import numpy as np
+import swarm_cli.storage as st
+real, calls = np.savez, []
+def savez(*a, **k):
+    calls.append(1)
+    os.kill(os.getpid(), signal.SIGINT)  # a second Ctrl-C while the result is being written
+    if len(calls) == 1 and os.environ.get("FAIL_FIRST"):
+        raise OSError(28, "No space left on device")
+    return real(*a, **k)
+st.np.savez = savez
+from swarm_cli.main import main
+sys.argv = ["swarm", "train", "--episodes", "2", "--followers", "20", "--trajectories", "4", "--steps", "5",
+            "-o", sys.argv[1]]
+main()
+'''
+
+
+def test_train_saves_through_a_ctrl_c_and_rescues_what_it_learned_when_the_output_fails(tmp_path):
+    import os
+
+    from swarm_cli.storage import load_q
+
+    out = tmp_path / "fq.npz"
+    r = subprocess.run([sys.executable, "-c", SAVE_WITH_SIGNALS, str(out)], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert load_q(out)[1]["episodes_done"] == 2
+    out2 = tmp_path / "fq2.npz"
+    r = subprocess.run([sys.executable, "-c", SAVE_WITH_SIGNALS, str(out2)], capture_output=True, text=True,
+                       timeout=300, env={**os.environ, "FAIL_FIRST": "1"})
+    assert r.returncode == 1 and "what was learned is in" in r.stderr, r.stderr[-2000:]
+    assert not out2.exists()
+    rescued = [p for p in tmp_path.glob("fq2.unsaved-*.npz")]
+    assert len(rescued) == 1 and load_q(rescued[0])[1]["episodes_done"] == 2
