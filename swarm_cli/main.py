@@ -343,8 +343,11 @@ def train(algorithm, alpha, model_name, followers, planner_agents, planner_budge
               help="Followers' start distribution, for training and for the controlled evaluation set alike: grid "
                    "(uniform over X², the default), annulus, or disc:R (disc:100 comes closest to the thesis's Γ "
                    "level; docs/results.md). Use its own --out folder: a folder's runs are of one distribution.")
+@click.option("--force", is_flag=True,
+              help="Replace finished work in --out made with other settings (a QDP file, learner runs); without "
+                   "it such a folder is refused before anything runs.")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary as the last line.")
-def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, start, as_json):
+def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, start, force, as_json):
     """Reproduce the thesis's Experiment I (M1) or II (M2) end to end.
 
     \b
@@ -435,8 +438,8 @@ def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, start
     with StopFlag() as stop:
         try:
             summary = run_reproduce(experiment, out_dir, quick, seed, progress, evaluator_for, stop=stop,
-                                    episodes=episodes, stride=stride, start=start)
-        except FileNotFoundError as exc:
+                                    episodes=episodes, stride=stride, start=start, force=force)
+        except (FileNotFoundError, FileExistsError) as exc:  # a missing prerequisite, or work it would replace
             raise click.ClickException(str(exc)) from None
         except KeyboardInterrupt as exc:
             progress(f"interrupted: {exc}")

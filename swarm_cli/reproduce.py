@@ -63,11 +63,13 @@ QUICK = Scale(followers=5_000, planners=(5_000, 20_000), episodes=40, qdp_backup
 ALPHAS = ("0.1", "0.8", "var")
 
 
-def _config_differences(meta: dict[str, Any], model: Model, cfg: LearnerConfig) -> str:
+def _config_differences(meta: dict[str, Any], model: Model, cfg: LearnerConfig, ignore: tuple[str, ...] = ()) -> str:
     """What differs between a saved run's configuration and the one asked for ('' if nothing),
-    so that a rerun reuses a finished run only when it is the same run."""
+    so that a rerun reuses a finished run only when it is the same run; ``ignore``: settings
+    that may differ."""
     saved = meta.get("learner", {})
-    diffs = [f"{k} {saved.get(k)!r} ≠ {v!r}" for k, v in cfg.to_dict().items() if saved.get(k) != v]
+    diffs = [f"{k} {saved.get(k)!r} ≠ {v!r}" for k, v in cfg.to_dict().items()
+             if saved.get(k) != v and k not in ignore]
     if meta.get("model", {}).get("name") != model.name:
         diffs.append(f"model {meta.get('model', {}).get('name')!r} ≠ {model.name!r}")
     return ", ".join(diffs)
@@ -128,12 +130,66 @@ def write_table(out: Path, name: str, title: str, header: list[str], rows: list[
 # --- the experiment ----------------------------------------------------------------------
 
 
+def _check_start(qdp_path: Path, start: str) -> None:
+    q_start = read_meta(qdp_path).get("evalset", {}).get("start", "grid")
+    if q_start != start:
+        raise FileNotFoundError(f"{qdp_path} holds F_DP evaluated from {q_start!r} starts, not {start!r}: give "
+                                f"--start {q_start}, or another --out folder for {start!r}")
+
+
+class ResultsConflict(FileExistsError):
+    """The results folder holds finished work made with other settings; nothing was replaced."""
+
+
+def _qdp_differences(qmeta: dict[str, Any], scale: Scale) -> str:
+    """What differs between a saved QDP file's settings and the scale's ('' if nothing)."""
+    from swarm.qdp import QDPConfig
+
+    want = QDPConfig(backups=scale.qdp_backups, samples=scale.qdp_samples, seed=0).to_dict()
+    saved = qmeta.get("qdp") if isinstance(qmeta.get("qdp"), dict) else {}
+    return ", ".join(f"{k} {saved.get(k)!r} ≠ {v!r}" for k, v in want.items() if saved.get(k) != v)
+
+
+def conflicts(exp: str, out_root: Path, scale: Scale, seed: int, episodes: int | None, start: str) -> list[str]:
+    """Finished work in the results folder that a run of ``exp`` at ``scale`` would replace: the
+    QDP file and finished (not interrupted) learner runs made with other settings, and, for
+    Experiment II, an F_Q(0.1) of Experiment I made with other settings than those asked for."""
+    out = out_root / exp
+    found: list[str] = []
+    qdp_path = out_root / "exp1" / "qdp_M1.npz"
+    if qdp_path.exists():
+        d = _qdp_differences(read_meta(qdp_path), scale)
+        if d:
+            found.append(f"{qdp_path} was computed with other settings ({d})")
+    model = M1 if exp == "exp1" else M2
+    for cfg in run_specs(scale, seed, episodes, start):
+        path = run_file(out, cfg)
+        if path.exists():
+            meta = read_meta(path)
+            d = _config_differences(meta, model, cfg)
+            if d and not meta.get("interrupted"):
+                found.append(f"{path} is a finished run with other settings ({d})")
+    if exp == "exp2":  # its own episodes may differ from those of the Experiment I run it starts from
+        src_cfg = run_specs(scale, seed, None, start)[0]
+        src = run_file(out_root / "exp1", src_cfg)
+        if src.exists():
+            d = _config_differences(read_meta(src), M1, src_cfg, ignore=("episodes",))
+            if d:
+                found.append(f"{src}, which Experiment II starts from, was trained with other settings ({d}): run "
+                             "exp1 with the same options first")
+    return found
+
+
 def reproduce(exp: str, out_root: Path, quick: bool, seed: int, progress: Callable[[str], None],
               evaluator_for: Callable[[Model], Any], stop=None, episodes: int | None = None,
-              stride: int | None = None, start: str = "grid") -> dict[str, Any]:
+              stride: int | None = None, start: str = "grid", force: bool = False) -> dict[str, Any]:
     """Run Experiment I (``exp1``) or II (``exp2``) and write its tables and figures. ``start``:
     the followers' start distribution of every learner (``evaluator_for`` builds the evaluation
-    sets on the same one); the folder's QDP policies must have been evaluated on it."""
+    sets on the same one); the folder's QDP policies must have been evaluated on it.
+
+    Finished work made with other settings (:func:`conflicts`) is never replaced silently: it
+    raises :class:`ResultsConflict` before anything runs, unless ``force`` (then the QDP file is
+    computed again and such runs are retrained). Interrupted runs are always retrained."""
     from evaluation import plots
     from evaluation.stats import paired_rows, two_sample_rows
 
@@ -147,22 +203,31 @@ def reproduce(exp: str, out_root: Path, quick: bool, seed: int, progress: Callab
     t_start = time.perf_counter()
     model = M1 if exp == "exp1" else M2
     if exp == "exp2":  # check the prerequisite before any work
-        src = run_file(out_root / "exp1", run_specs(scale, seed, start=start)[0])  # F_Q(0.1) of Exp I
+        src = run_file(out_root / "exp1", run_specs(scale, seed, episodes, start)[0])  # F_Q(0.1) of Exp I
         if not src.exists():
             raise FileNotFoundError(f"Experiment II starts from F_Q(0.1) of Experiment I ({src}); "
                                     f"run `swarm reproduce exp1{' --quick' if quick else ''}` first")
+    qdp_path = out_root / "exp1" / "qdp_M1.npz"
+    if qdp_path.exists():  # a folder's runs are of one start distribution: said first, as the likeliest mix-up
+        _check_start(qdp_path, start)
+    found = conflicts(exp, out_root, scale, seed, episodes, start)
+    if found and (not force or any("Experiment II starts from" in f for f in found)):
+        raise ResultsConflict("the results folder holds work made with other settings, which this run would "
+                              "replace:\n  " + "\n  ".join(found) + "\nuse another --out"
+                              + ("" if any("Experiment II starts from" in f for f in found) else
+                                 ", or --force to replace them"))
     ev = evaluator_for(model)
 
     # 1. QDP in M1, flown in M1 and M2 (shared by both experiments)
-    qdp_path = out_root / "exp1" / "qdp_M1.npz"
-    if not qdp_path.exists():
+    stale = qdp_path.exists() and bool(_qdp_differences(read_meta(qdp_path), scale))  # only with force (above)
+    if stale:
+        progress(f"[{exp}] {qdp_path} was computed with other settings; computing it again (--force); the "
+                 "old file stays until the new one is complete")
+    if stale or not qdp_path.exists():
         progress(f"[{exp}] QDP F_DP(1..{scale.qdp_backups}) in M1 (S={scale.qdp_samples}) ...")
         _run_qdp(qdp_path, scale, evaluator_for, progress)
     qmeta = read_meta(qdp_path)
-    q_start = qmeta.get("evalset", {}).get("start", "grid")
-    if q_start != start:
-        raise FileNotFoundError(f"{qdp_path} holds F_DP evaluated from {q_start!r} starts, not {start!r}: give "
-                                f"--start {q_start}, or another --out folder for {start!r}")
+    _check_start(qdp_path, start)
     dp6 = load_policy(f"{qdp_path}:6")
     g_dp6 = ev.gamma(dp6.actions)
     bench = float(g_dp6.mean())

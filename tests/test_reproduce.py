@@ -98,3 +98,32 @@ def test_a_start_distribution_applies_to_every_learner_and_the_evaluation_and_fo
     assert s["benchmark_gamma_ave"] < 0.75 * grid_summary["benchmark_gamma_ave"]
     bad = _swarm("reproduce", "exp1", "--quick", "--start", "disc:-3", "--out", str(tmp_path / "x"))
     assert bad.returncode == 2 and "--start" in bad.stderr
+
+
+def test_finished_work_made_with_other_settings_is_never_replaced_silently(tmp_path):
+    """A finished full-scale run and a QDP file of other settings in the folder of a quick run:
+    refused before anything runs, the files untouched, unless --force; and Experiment II refuses
+    to start from an F_Q(0.1) trained with other settings."""
+    import numpy as np
+
+    from swarm.grid import Q_SHAPE, STATE_SHAPE
+    from swarm.params import M1
+    from swarm_cli.reproduce import FULL, QUICK, conflicts, run_file, run_specs
+    from swarm_cli.storage import load_q, save_policies, save_q
+
+    full = run_specs(FULL, 0)[0]  # F_Q(0.1): 50,000 followers x 1000 episodes
+    run = run_file(tmp_path / "exp1", full)
+    save_q(run, np.full(Q_SHAPE, 7, np.float32), {"kind": "learned", "learner": full.to_dict(),
+                                                  "model": M1.to_dict(), "interrupted": False})
+    qdp = tmp_path / "exp1" / "qdp_M1.npz"
+    save_policies(qdp, [np.ones(STATE_SHAPE, np.uint8)] * 6, list(range(1, 7)),
+                  {"kind": "qdp", "qdp": {"backups": 6, "samples": 2, "seed": 0}, "evalset": {"start": "grid"}})
+    found = conflicts("exp1", tmp_path, QUICK, 0, 1, "grid")
+    assert any(str(qdp) in f and "other settings" in f for f in found)
+    assert any(str(run) in f and "followers 50000 ≠ 5000" in f for f in found)
+    r = _swarm("reproduce", "exp1", "--quick", "--episodes", "1", "--out", str(tmp_path))
+    assert r.returncode == 1 and "finished run with other settings" in r.stderr and "--force" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and float(load_q(run)[0].flat[0]) == 7.0
+    assert any("Experiment II starts from" in f for f in conflicts("exp2", tmp_path, QUICK, 0, 1, "grid"))
+    r = _swarm("reproduce", "exp2", "--quick", "--episodes", "1", "--out", str(tmp_path), "--force")
+    assert r.returncode == 1 and "Experiment II starts from" in r.stderr and "--force to replace" not in r.stderr
