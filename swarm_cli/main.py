@@ -126,8 +126,9 @@ def qdp(model_name, backups, samples, seed, gamma, eval_models, keep, output, fo
 @eval_options
 @click.option("--save-gamma", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the Γ values (one row per trajectory) as CSV.")
+@click.option("--force", is_flag=True, help="Replace an existing --save-gamma file.")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary as the last line.")
-def evaluate(policy, model_name, substeps, eval_seed, trajectories, steps, start, save_gamma, as_json):
+def evaluate(policy, model_name, substeps, eval_seed, trajectories, steps, start, save_gamma, force, as_json):
     """Fly POLICY over the controlled trajectories and report Γ_Ave and σ (4.1).
 
     POLICY is a policy file, FILE:N for one table of a multi-policy file (F_DP(N) of a
@@ -136,6 +137,10 @@ def evaluate(policy, model_name, substeps, eval_seed, trajectories, steps, start
     model = build_model(model_name, substeps)
     try:
         pols = load_policies(policy)
+        if save_gamma:  # before the evaluation, not after it
+            from .training import check_writable
+
+            check_writable(save_gamma, force)
     except PolicyFileError as exc:
         _fail(exc)
     ev = make_evaluator(model, eval_seed, trajectories, steps, start)
@@ -149,8 +154,11 @@ def evaluate(policy, model_name, substeps, eval_seed, trajectories, steps, start
         click.echo(f"{pol.name:>24s}  in {model.name}:  Γ_Ave {row['gamma_ave']:9.4f}  σ {row['sigma']:9.4f}"
                    f"  n {row['n']}")
     if save_gamma:
+        from .storage import atomic_write
+
         header = ",".join(gammas)
-        np.savetxt(save_gamma, np.column_stack(list(gammas.values())), delimiter=",", header=header, comments="")
+        atomic_write(save_gamma, lambda tmp: np.savetxt(tmp, np.column_stack(list(gammas.values())), delimiter=",",
+                                                        header=header, comments=""), force=force)
         progress(f"wrote {save_gamma}")
     if as_json:
         out: dict[str, Any] = {"model": model.name, "evalset": evalset_meta(ev)}

@@ -157,3 +157,23 @@ def test_train_saves_through_a_ctrl_c_and_rescues_what_it_learned_when_the_outpu
     assert not out2.exists()
     rescued = [p for p in tmp_path.glob("fq2.unsaved-*.npz")]
     assert len(rescued) == 1 and load_q(rescued[0])[1]["episodes_done"] == 2
+
+
+def test_evaluate_checks_its_gamma_file_before_it_flies_and_replaces_it_only_with_force(tmp_path):
+    import numpy as np
+
+    from swarm.grid import STATE_SHAPE
+    from swarm_cli.storage import save_policies
+
+    pol = save_policies(tmp_path / "p.npz", [np.ones(STATE_SHAPE, np.uint8)] * 2, [1, 2], {"kind": "qdp"})
+    csv = tmp_path / "g.csv"
+    csv.write_text("keep\n")
+    base = [sys.executable, "-m", "swarm_cli.main", "evaluate", f"{pol}:1,1,2", "--trajectories", "5", "--steps",
+            "5", "--save-gamma", str(csv)]
+    r = subprocess.run(base, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "exists; pass --force" in r.stderr and "Γ_Ave" not in r.stdout
+    assert csv.read_text() == "keep\n"
+    r = subprocess.run([*base, "--force"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    lines = csv.read_text().splitlines()
+    assert lines[0].count(",") == 1 and len(lines) == 6  # two policies (the repeated one once), five trajectories
