@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import signal
 import struct
 import subprocess
@@ -554,6 +555,12 @@ def _up(run: str, tmp: Path, *extra: str) -> tuple[subprocess.Popen, list[str]]:
     return up, lines
 
 
+def _gammas_seen(lines: list[str]) -> set[int]:
+    """The episodes whose Γ swarm up printed live (it hears the evaluator once Zenoh's gossip has
+    linked their sessions, so not always from episode 0 on)."""
+    return {int(m.group(1)) for ln in list(lines) if (m := re.match(r"\s*episode\s+(\d+)\s+Γ_Ave", ln))}
+
+
 def _finish(up: subprocess.Popen, timeout: float) -> str:
     """Its standard output once it has ended (stopped after ``timeout`` s), all of its standard error read."""
     out: list[str] = []
@@ -578,7 +585,7 @@ def test_swarm_up_fails_fast_when_its_leader_dies_with_no_restart_left(tmp_path)
     and exits 1; nothing is left behind."""
     run = f"sld{os.getpid()}"
     up, lines = _up(run, tmp_path, "--episodes", "200", "--clock", "realtime", "--speed", "40")
-    _wait(lambda: any("episode    3  Γ_Ave" in ln for ln in lines), 120, "episode 3's Γ")
+    _wait(lambda: max(_gammas_seen(lines), default=-1) >= 3, 120, "a Γ of episode 3 or later")
     t_kill = time.time()
     os.kill(pid_of(run, "leader"), signal.SIGKILL)
     out = _finish(up, 90)
@@ -587,7 +594,7 @@ def test_swarm_up_fails_fast_when_its_leader_dies_with_no_restart_left(tmp_path)
     assert took < 40, f"swarm up took {took:.0f} s to end after its leader died"
     s = json.loads(out.strip().splitlines()[-1])
     assert "leader exited with code -9" in s["failed"] and s["exit_codes"]["leader"] == -9
-    assert {0, 1, 2, 3} <= {p["episode"] for p in s["curve"]}
+    assert {0, 1, 2, 3} <= {p["episode"] for p in s["curve"]}  # the evaluator, stopped, reports its curve
     assert any("the run failed" in ln for ln in lines)
     assert not list_segments(f"flocking-{run}") and not procs_of(run)
 
@@ -601,16 +608,17 @@ def test_an_evaluator_restarted_after_the_runs_end_is_not_waited_for(tmp_path):
     # it), and a restarted evaluator needs seconds to come up
     up, lines = _up(run, tmp_path, "--episodes", str(episodes), "--clock", "realtime", "--speed", "200",
                     "--restart", "1")
-    _wait(lambda: any(f"episode   {episodes - 8}  Γ_Ave" in ln for ln in lines), 120, "the last episodes' Γ")
+    _wait(lambda: max(_gammas_seen(lines), default=-1) >= episodes - 8, 120, "the last episodes' Γ")
     t_kill = time.time()
     os.kill(pid_of(run, "evaluator"), signal.SIGKILL)
+    seen = _gammas_seen(lines)  # what the launcher printed before the kill
     out = _finish(up, 200)
     took = time.time() - t_kill
     assert up.returncode == 0, "".join(lines)[-3000:]
     assert took < 60, f"swarm up took {took:.0f} s to end after the evaluator's restart"
     s = json.loads(out.strip().splitlines()[-1])
     assert s["restarts"]["evaluator"] == 1
-    assert set(range(episodes - 7)) <= {p["episode"] for p in s["curve"]}
+    assert len(seen) >= 3 and seen <= {p["episode"] for p in s["curve"]}
     assert not list_segments(f"flocking-{run}") and not procs_of(run)
 
 
