@@ -104,6 +104,8 @@ def _fmt(v: Any) -> str:
     if v is None:
         return "–"
     if isinstance(v, float):
+        if np.isnan(v):  # e.g. the t of a policy that flies exactly as the benchmark: undefined, not infinite
+            return "NaN"
         if not np.isfinite(v):
             return "-Inf" if v < 0 else "Inf"
         return f"{v:.3E}" if (v != 0 and abs(v) < 1e-3) else f"{v:.3f}"
@@ -350,7 +352,9 @@ def _tables(exp, out, scale, qmeta, gammas, results, bench, two_sample_rows, pai
                      "Std. Dev.", "99.9% lower", "99.9% upper", "H2 99.9% upper", "paired t", "paired p (H1)",
                      "paired p (H2)"], trows,
                     note="Two-sample tests as the thesis lays them out (DoF 1998, Std. Dev. = √((σ1²+σ2²)/2)); the "
-                         "paired tests use that every policy flies the same 1000 trajectories.")
+                         "paired tests use that every policy flies the same 1000 trajectories. The H2 bound here is "
+                         "one-sided at 99.9%; the thesis's one-sided 'Upper' bounds are at 95% (docs/results.md, "
+                         "'Statistics'; `swarm compare --confidence 0.95` gives those).")
     return summary
 
 

@@ -127,3 +127,17 @@ def test_finished_work_made_with_other_settings_is_never_replaced_silently(tmp_p
     assert any("Experiment II starts from" in f for f in conflicts("exp2", tmp_path, QUICK, 0, 1, "grid"))
     r = _swarm("reproduce", "exp2", "--quick", "--episodes", "1", "--out", str(tmp_path), "--force")
     assert r.returncode == 1 and "Experiment II starts from" in r.stderr and "--force to replace" not in r.stderr
+
+
+def test_table_cells_say_nan_for_an_undefined_statistic():
+    """A policy that flies exactly as the benchmark has an undefined paired t: the table says NaN,
+    not Inf (which would read as infinitely significant)."""
+    import numpy as np
+
+    from evaluation.stats import paired_rows
+    from swarm_cli.reproduce import _fmt
+
+    y = np.linspace(1.0, 9.0, 50)
+    p1, _ = paired_rows("F", y, y.copy())
+    assert [_fmt(p1.t), _fmt(p1.p)] == ["NaN", "NaN"]
+    assert [_fmt(float("inf")), _fmt(float("-inf")), _fmt(1e-5), _fmt(2.0)] == ["Inf", "-Inf", "1.000E-05", "2.000"]
