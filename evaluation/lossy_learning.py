@@ -103,8 +103,9 @@ def train_lossy(model: Model, cfg: LearnerConfig, evaluator, faults: LinkFaults 
             b.begin(e, lead[0, 0], lead[0, 1], lead[0, 2])
         for k in range(cfg.steps + 1):
             for g, (b, link) in enumerate(zip(batches, links, strict=True)):
-                if k > 0:
-                    now = float(k) if link.faults.unit == "ticks" else float(k) * 1000.0  # one tick = 1 s
+                if k > 0:  # the link's time runs on across episodes, as a follower node's does
+                    t_run = float(e * (cfg.steps + 1) + k)
+                    now = t_run if link.faults.unit == "ticks" else t_run * 1000.0  # one tick = 1 s
                     link.send(msgs[k], now)
                     for m in link.due(now):
                         if m["episode"] == e and m["tick"] > newest[g]["tick"]:

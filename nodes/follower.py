@@ -87,13 +87,18 @@ def run_from_args(args: argparse.Namespace) -> int:
                 st["cpu0"] = time.process_time()
             if k == 0:  # a new episode, or one flown again by a restarted leader (--resume)
                 batch.begin(e, msg["x"], msg["y"], msg["psi"])
-                st["newest"] = msg  # the start is known exactly
+                st["newest"] = msg  # the start is known exactly: past the link's faults, counted
+                with node.links.lock:
+                    node.links.took(node.keys.leader_state, msg, exempt=True)
             elif e != batch.episode:
                 return  # joined mid-episode: wait for the next episode's first tick
             else:
                 with node.links.lock:
-                    now = float(k) if link.faults.unit == "ticks" else time.time() * 1000.0
+                    # the link's time runs on across episodes (the leader's ticks as this node counts them),
+                    # so what is still in flight at an episode's end comes out, stale, in the next one
+                    now = float(node.links.tick) if link.faults.unit == "ticks" else time.time() * 1000.0
                     for m in link.pass_on(msg, now):
+                        node.links.took(node.keys.leader_state, m)
                         if m["episode"] == e and m["tick"] > st["newest"]["tick"]:
                             st["newest"] = m
             newest = st["newest"]

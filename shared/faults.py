@@ -90,12 +90,17 @@ class LinkFaults:
     def __post_init__(self) -> None:
         for name in ("loss", "p_gb", "p_bg", "loss_good", "loss_bad", "reorder", "duplicate"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and 0.0 <= v <= 1.0):
                 raise ValueError(f"{name} must be a probability in [0, 1], got {v!r}")
         for name in ("latency", "jitter"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and 0.0 <= v <= 1e6):
-                raise ValueError(f"{name} must be >= 0, got {v!r}")
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and 0.0 <= v <= MAX_DELAY):
+                raise ValueError(f"{name} must be in [0, {MAX_DELAY:g}] (ticks or ms), got {v!r}")
+        if self.p_gb == 0:
+            idle = [n for n, d in (("p_bg", 1.0), ("loss_good", 0.0), ("loss_bad", 1.0)) if getattr(self, n) != d]
+            if idle:
+                raise ValueError(f"{', '.join(idle)} apply only to Gilbert–Elliott bursts: give p_gb > 0 as well "
+                                 "(or 'loss' for independent losses)")
         if self.unit not in UNITS:
             raise ValueError(f"unit must be one of {UNITS}, got {self.unit!r}")
         if self.p_gb > 0 and self.p_bg <= 0:
@@ -115,6 +120,10 @@ class LinkFaults:
             return self.loss
         bad = self.p_gb / (self.p_gb + self.p_bg)
         return (1 - bad) * self.loss_good + bad * self.loss_bad
+
+
+MAX_DELAY = 1e6
+"""The largest latency or jitter accepted (ticks or ms)."""
 
 
 @dataclass
@@ -319,6 +328,10 @@ def parse_config(data: dict[str, Any]) -> FaultConfig:
             if not (isinstance(pattern, str) and pattern and all(pattern.split("/"))):
                 raise ValueError(f"[[link]] #{i}: key {pattern!r} is not a key expression (segments separated by "
                                  "'/', none empty)")
+            glob = [seg for seg in pattern.split("/") if ("*" in seg or "$" in seg) and seg not in ("*", "**")]
+            if glob:
+                raise ValueError(f"[[link]] #{i}: key {pattern!r}: wildcards are whole segments, '*' (one) or "
+                                 f"'**' (any number), not {glob[0]!r}")
         bad = set(t) - _FAULT_FIELDS
         if bad:
             raise ValueError(f"[[link]] #{i}: unknown settings {sorted(bad)}; known: {sorted(_FAULT_FIELDS)}, "
@@ -424,6 +437,17 @@ class ReceivingLinks:
             rx.manual = True
             return rx.link
 
+    def took(self, key: str, msg: Any, exempt: bool = False) -> None:
+        """What a node that drives a :meth:`manual` link took from it (call under :attr:`lock`):
+        observed for the seen-duplicate and seen-out-of-order counts. ``exempt``: a message that
+        bypassed the link's faults (the follower's tick 0, whose start it always knows), counted
+        as offered and delivered so that the link's counts balance."""
+        rx = self._rx(key)
+        if exempt:
+            rx.link.counters["offered"] += 1
+            rx.link.counters["delivered"] += 1
+        self._observe(rx, msg)
+
     def _now(self, rx: _Rx) -> float:
         return float(self.tick) if rx.link.faults.unit == "ticks" else time.monotonic() * 1000.0
 
@@ -473,7 +497,10 @@ class ReceivingLinks:
     def advance_tick(self, episode: int, tick: int) -> bool:
         """The leader's tick (episode, tick) happened; releases what links in ticks hold for it."""
         with self.lock:
-            if self._last_tick is not None and (episode, tick) <= self._last_tick:
+            last = self._last_tick
+            # a restarted leader (--resume) flies its interrupted episode again from tick 0: a new flight
+            new_flight = tick == 0 and last is not None and episode >= last[0] and (episode, tick) != last
+            if last is not None and (episode, tick) <= last and not new_flight:
                 return False
             self._last_tick = (episode, tick)
             self.tick += 1

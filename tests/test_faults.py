@@ -124,3 +124,36 @@ def test_config_from_file_and_environment(tmp_path, monkeypatch):
     monkeypatch.delenv("FLOCK_FAULTS")
     assert load_config().rules == ()
     assert parse_config({}).seed == 0 and math.isclose(LinkFaults(loss=0.25).mean_loss, 0.25)
+
+
+def test_a_leader_that_flies_an_episode_again_restarts_the_tick_clock():
+    """A restarted leader (--resume) flies its interrupted episode from tick 0 again: links in
+    ticks go on releasing, instead of holding everything until the new flight passes the old one."""
+    from shared.faults import ReceivingLinks
+
+    got = []
+    rl = ReceivingLinks(load_config('[[link]]\nlink = "follower->planner"\nlatency = 1'), "planner", "planner",
+                        "flock/r", got.append)
+    key = "flock/r/follower/f0/transition"
+    for k in range(41):  # episode 5 up to tick 40, then the leader crashes
+        rl.advance_tick(5, k)
+    for k in range(30):  # and flies episode 5 again
+        assert rl.advance_tick(5, k)  # tick 0 of the new flight too
+        rl.offer(key, {"episode": 5, "tick": k}, k)
+    assert len(got) == 29 and rl.snapshot()[0]["pending"] == 1
+    assert not rl.advance_tick(5, 29) and not rl.advance_tick(4, 3)  # a repeat, or an older tick: nothing
+
+
+@pytest.mark.parametrize("text, words", [
+    ('[[link]]\nlink = "leader->follower"\nloss_bad = 0.5', "apply only to Gilbert–Elliott bursts"),
+    ('[[link]]\nlink = "leader->follower"\np_bg = 0.2', "apply only to Gilbert–Elliott bursts"),
+    ('[[link]]\nlink = "leader->follower"\nloss = true', "must be a probability"),
+    ('[[link]]\nlink = "leader->follower"\nlatency = true', "latency must be in"),
+    ('[[link]]\nlink = "leader->follower"\nlatency = 1e7', "latency must be in [0, 1e+06]"),
+    ('[[link]]\nkey = "flock/*/follower/$*/ack"', "wildcards are whole segments"),
+    ('[[link]]\nkey = "flock/*/follower/zz*/ack"', "wildcards are whole segments"),
+])
+def test_settings_that_would_do_nothing_or_never_match_are_refused(text, words):
+    with pytest.raises(ValueError) as exc:
+        load_config(text)
+    assert words in str(exc.value)

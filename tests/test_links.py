@@ -342,7 +342,9 @@ def test_recorded_link_counts_balance_and_match_the_settings(lossy_runs):
     for r in links:
         if not r["rule"]:
             assert r["offered"] == r["delivered"] and r["dropped"] == r["duplicated"] == 0, r
-    assert by[("follower-0", "leader/state")]["offered"] == EPISODES * STEPS  # tick 0 of an episode is exact
+    # every broadcast is counted, tick 0 too (which the follower takes exactly, past the link's faults)
+    fl = by[("follower-0", "leader/state")]
+    assert fl["offered"] == fl["recorded"] == fl["delivered"] == EPISODES * (STEPS + 1)
     text = format_report(rec)
     assert "follower->leader" in text and "follower->planner" in text and "UNBALANCED" not in text
     res = subprocess.run([sys.executable, "-m", "swarm_cli.main", "analyze", s["recording"], "--json"],
@@ -409,3 +411,24 @@ def test_threads_are_not_left_behind():
     links.start(0.01, lambda: None)
     links.stop()
     assert not [t for t in threading.enumerate() if t.name == "links-leader" and t.is_alive()]
+
+
+def test_the_followers_broadcast_link_runs_across_episodes_and_sees_what_it_takes(tmp_path):
+    """leader → follower-0 three ticks late, leader → follower-1 duplicated and reordered: what is
+    in flight at an episode's end comes out in the next one (pending stays bounded, it used to grow
+    by the latency every episode), tick 0 is counted, and the follower's end of the link sees the
+    duplicates and reorderings it takes."""
+    faults = ('seed = 3\n[[link]]\nkey = "flock/*/leader/state"\nreceiver = "follower-0"\nlatency = 3\n'
+              '[[link]]\nkey = "flock/*/leader/state"\nreceiver = "follower-1"\nduplicate = 0.5\nreorder = 0.3\n')
+    run = f"lkf{os.getpid()}"
+    s, _ = _up(tmp_path, run, faults, "--no-evaluator", "--planner-agents", "0")
+    assert all(code == 0 for code in s["exit_codes"].values()), s["exit_codes"]
+    rec = analyze(s["recording"])
+    by = {(r["node"], r["key"].split("/", 2)[2]): r for r in rec["links"]}
+    late, dup = by[("follower-0", "leader/state")], by[("follower-1", "leader/state")]
+    for r in (late, dup):
+        assert r["offered"] == r["recorded"] == EPISODES * (STEPS + 1) and _balanced(r) and r["balanced"], r
+    assert late["pending"] <= 3 and late["delivered"] == late["offered"] - late["pending"], late
+    assert dup["duplicated"] > 0 and dup["reordered"] > 0 and dup["pending"] <= 3, dup
+    assert dup["seen_duplicates"] > 0 and dup["seen_out_of_order"] > 0, dup
+    assert s["node_summaries"]["follower-0"]["mean_staleness"] > 2.5  # three ticks late but for each tick 0
