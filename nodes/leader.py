@@ -479,8 +479,10 @@ def run_from_args(args: argparse.Namespace) -> int:
             handle(node.get(0.05))
     elapsed, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     stopped = node.stop.is_set()
-    node.put(node.keys.clock, "clock", episode=args.episodes, tick=0, phase="done", episodes=args.episodes,
-             steps=args.steps, followers=len(followers))
+    # 'done' names the episodes flown (all of them, or where a stop cut the run short): the evaluator's
+    # final point is labelled with it
+    node.put(node.keys.clock, "clock", episode=int(node.counters["episodes"]), tick=0, phase="done",
+             episodes=args.episodes, steps=args.steps, followers=len(followers))
     if stopped and node.counters["episodes"] < args.episodes:
         checkpoint()  # a later --resume continues from here
     time.sleep(0.2)

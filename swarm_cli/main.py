@@ -339,7 +339,8 @@ def train(algorithm, alpha, model_name, followers, planner_agents, planner_budge
 @main.command()
 @click.argument("experiment", type=click.Choice(["exp1", "exp2", "exp3"]))
 @click.option("--quick", is_flag=True,
-              help="Scaled down (5,000 followers, planners of 5,000/20,000, 40 episodes, F_DP(1..10)): minutes.")
+              help="Scaled down (5,000 followers, planners of 5,000/20,000, 40 episodes, F_DP(1..10)): about a "
+                   "minute (exp1 28 s, exp2 40 s here).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("results"),
               show_default=True, help="Results folder (runs, tables, figures); finished runs are reused.")
 @click.option("--seed", type=click.IntRange(0), default=0, show_default=True, help="Seed of every learner.")

@@ -16,13 +16,19 @@ ROLES = ("leader", "follower", "planner", "evaluator", "recorder", "router")
 
 @click.command(context_settings={"ignore_unknown_options": True, "allow_extra_args": True,
                                 "help_option_names": []})
-@click.argument("role", type=click.Choice(ROLES))
+@click.argument("role", required=False, type=click.Choice([*ROLES, "-h", "--help"]), metavar="ROLE")
 @click.argument("node_args", nargs=-1, type=click.UNPROCESSED)
-def node(role, node_args):
+@click.pass_context
+def node(ctx, role, node_args):
     """Run one node of a swarm (one per terminal): leader, follower, planner, evaluator,
     recorder or router. `swarm node ROLE --help` lists the node's own options."""
     import argparse
     import importlib
+
+    if role in (None, "-h", "--help"):  # the options after ROLE are the node's own: --help is handled here
+        click.echo(ctx.get_help())
+        click.echo(f"\nRoles: {', '.join(ROLES)}.")
+        ctx.exit(0 if role else 2)
 
     mod = importlib.import_module(f"nodes.{role}")
     parser = argparse.ArgumentParser(prog=f"swarm node {role}", description=(mod.__doc__ or "").strip())
@@ -190,7 +196,9 @@ def clean(remove_all, as_json):
 @click.option("--json", "as_json", is_flag=True, help="Print the analysis as JSON on the last line.")
 def analyze(recording, out_dir, as_json):
     """Analyse a recorded run (MCAP): Γ_Ave over episodes as the evaluator published it,
-    message counts and rates per topic and node, gaps in each stream, plots."""
+    message counts and rates per topic and node, gaps in each stream (by the recorded
+    clock's flights), the counters of every link (faults injected and observed), and
+    learning-curve and trajectory plots with --out."""
     from evaluation.analyze import analyze as run_analyze
     from evaluation.analyze import format_report
 

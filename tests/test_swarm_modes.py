@@ -91,8 +91,9 @@ def test_a_swarm_with_half_its_leader_broadcasts_lost_and_5_ticks_late_completes
         f = s["node_summaries"][name]
         assert f["ticks"] == 3 * 31
         link = f["link"]
-        # every broadcast after the first tick of an episode is offered to the faulty link
-        assert link["offered"] == 3 * 30 and 0.3 < link["dropped"] / link["offered"] < 0.7
+        # every broadcast is counted; all but the first tick of an episode (taken exactly) go through the faults
+        assert link["offered"] == 3 * 31 and 0.3 < link["dropped"] / (link["offered"] - 3) < 0.7
+        assert link["pending"] <= 5  # only what the last 5 ticks sent: the link's time runs across episodes
         assert f["mean_staleness"] > 5  # at least the latency, plus the gaps of lost broadcasts
     assert not Path(f"/dev/shm/flocking-{run}").exists()
 
@@ -114,6 +115,8 @@ def test_ctrl_c_stops_every_node_and_removes_the_segment(tmp_path):
     assert p.returncode == 130, err[-2000:]
     s = _last_json(out)
     assert s["interrupted"] and s["leader"]["episodes"] < 500
+    # the final evaluation is of the episodes flown, not of the 500 asked for
+    assert s["curve"] and max(p["episode"] for p in s["curve"]) <= s["leader"]["episodes"]
     assert procs_of(run) == []
     assert not Path(f"/dev/shm/flocking-{run}").exists()
 
