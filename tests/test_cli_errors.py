@@ -177,3 +177,14 @@ def test_evaluate_checks_its_gamma_file_before_it_flies_and_replaces_it_only_wit
     assert r.returncode == 0, r.stderr
     lines = csv.read_text().splitlines()
     assert lines[0].count(",") == 1 and len(lines) == 6  # two policies (the repeated one once), five trajectories
+
+
+def test_swarm_node_help_lists_the_roles_and_each_roles_help_its_options():
+    r = subprocess.run([sys.executable, "-m", "swarm_cli.main", "node", "--help"], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0 and "Roles: leader, follower, planner, evaluator, recorder, router." in r.stdout
+    r = subprocess.run([sys.executable, "-m", "swarm_cli.main", "node"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "Roles:" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "swarm_cli.main", "node", "router", "--help"], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0 and "--listen" in r.stdout and "--run" not in r.stdout
