@@ -28,6 +28,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_from_args(args: argparse.Namespace) -> int:
+    if args.stride < 1:
+        raise ValueError(f"--stride must be >= 1, got {args.stride}")
+    if args.trajectories < 2:
+        raise ValueError(f"--trajectories must be >= 2 (σ needs two), got {args.trajectories}")
     model = model_by_name(args.model)
     node = Node(args, "evaluator")
     table = attach_table(args.table, args.run, 30.0, writer=False)
@@ -60,7 +64,12 @@ def run_from_args(args: argparse.Namespace) -> int:
         if m["phase"] == "start" and m["episode"] % args.stride == 0:
             evaluate(m["episode"])
         elif m["phase"] == "done":
-            final = evaluate(m["episode"])
+            if curve and curve[-1]["episode"] == m["episode"]:
+                # stopped in the middle of an episode whose start was evaluated: that point stays the
+                # curve's last; the final table is flown for the t-tests only
+                final = ev.gamma_q(np.array(table.q))
+            else:
+                final = evaluate(m["episode"])
             break
     summary = {"node": node.name, "role": "evaluator", "curve": curve}
     if final is not None and base is not None:

@@ -23,6 +23,10 @@ from swarm.trainer import EpisodeReport, LearnerConfig, Trainer
 from .common import Node, add_common, add_model_args
 from .follower import attach_table
 
+CONTINUOUS_STREAMS = 1 << 40
+"""Random streams of the continuous passes: ``Trainer.episode`` = this + the pass's number, far
+above any episode, so that no pass draws what an episode's pass or another pass draws."""
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common(p, "planner")
@@ -56,6 +60,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     planned: list[int] = []
     done = False
     want_plan = None
+    last_end = -1  # the last on-line episode whose end has arrived
 
     def fold() -> None:
         nonlocal samples
@@ -69,7 +74,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             pending_l.clear()
 
     def take(item) -> None:
-        nonlocal done, want_plan
+        nonlocal done, want_plan, last_end
         tag, m, _ = item
         if tag == "transition":
             row = [m["x"], m["y"], m["psi"], m["roll"], m["action"], m["x2"], m["y2"], m["psi2"], m["end_roll"]]
@@ -79,6 +84,7 @@ def run_from_args(args: argparse.Namespace) -> int:
                 done = True
             elif m["phase"] == "end":
                 want_plan = m["episode"]
+                last_end = max(last_end, m["episode"])
 
     while not node.stop.is_set() and not done:
         item = node.get(0.0 if args.mode == "continuous" else 0.2)
@@ -100,10 +106,13 @@ def run_from_args(args: argparse.Namespace) -> int:
             want_plan = None
             time.sleep(0.05)
             continue
-        tr.episode = want_plan if want_plan is not None else passes
+        # a pass after an episode's end plans with that episode's random streams (as in process); one in
+        # between (continuous mode) with streams of its own, never those of an episode or of another pass
+        tr.episode = want_plan if want_plan is not None else CONTINUOUS_STREAMS + passes
+        planned_episode = want_plan if want_plan is not None else last_end
         rep = EpisodeReport(tr.episode, 0, 0.0)
         tr._plan(rep)
-        planned.append(tr.episode)
+        planned.append(planned_episode)
         passes += 1
         followers += rep.planner_followers
         updates += rep.planner_updates
@@ -113,7 +122,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         report = {"passes": passes, "planner_followers": followers, "planner_updates": updates,
                   "planner_seconds": plan_seconds, "model_samples": samples,
                   "last_pass_followers": rep.planner_followers,
-                  "last_pass_complete": float(rep.planner_complete), "planned_episode": tr.episode}
+                  "last_pass_complete": float(rep.planner_complete), "planned_episode": planned_episode}
         for key, val in report.items():
             node.counters[key] = val
         node.status("running")

@@ -23,6 +23,8 @@ import pytest
     (["train", "--train-start", "disc:-5", "--episodes", "1"], "disc"),
     (["up", "--restart", "-1"], "-1 is not in the range x>=0"),
     (["node", "follower", "--run", "r1", "--table", "t", "--wire", "pickle"], "invalid choice: 'pickle'"),
+    (["node", "evaluator", "--run", "r1", "--table", "t", "--stride", "0"], "--stride must be >= 1"),
+    (["node", "evaluator", "--run", "r1", "--table", "t", "--trajectories", "1"], "--trajectories must be >= 2"),
 ])
 def test_bad_values_get_a_clear_error(args, words):
     r = subprocess.run([sys.executable, "-m", "swarm_cli.main", *args], capture_output=True, text=True, timeout=120)

@@ -117,6 +117,8 @@ def test_ctrl_c_stops_every_node_and_removes_the_segment(tmp_path):
     assert s["interrupted"] and s["leader"]["episodes"] < 500
     # the final evaluation is of the episodes flown, not of the 500 asked for
     assert s["curve"] and max(p["episode"] for p in s["curve"]) <= s["leader"]["episodes"]
+    eps = [p["episode"] for p in s["curve"]]
+    assert len(eps) == len(set(eps))  # no episode evaluated twice (its start, then the stop)
     assert procs_of(run) == []
     assert not Path(f"/dev/shm/flocking-{run}").exists()
 
@@ -160,3 +162,20 @@ def test_a_second_leader_of_a_running_run_is_refused():
         assert other.returncode == 0, err[-2000:]
         assert _last_json(out)["episodes"] == 1
     assert not Path(f"/dev/shm/{table}").exists()
+
+
+def test_a_continuous_planner_labels_its_passes_by_the_episodes_that_ended(tmp_path):
+    """--planner-mode continuous with --plan-barrier: a pass between two episode ends reports the last
+    episode that ended (not its own count, which let the barrier stop waiting), and every episode's
+    end is planned for."""
+    run = f"cont{os.getpid()}"
+    cmd = [sys.executable, "-m", "swarm_cli.main", "up", "--episodes", "4", "--followers", "2", "--planner-agents",
+           "2000", "--planner-mode", "continuous", "--plan-barrier", "--no-recorder", "--run", run, "--out",
+           str(tmp_path), "--json"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    s = _last_json(res.stdout)
+    planned = s["node_summaries"]["planner"]["planned_episodes"]
+    assert planned and all(-1 <= e <= 3 for e in planned), planned
+    assert planned == sorted(planned) and {0, 1, 2, 3} <= set(planned), planned
+    assert not Path(f"/dev/shm/flocking-{run}").exists()
