@@ -91,6 +91,11 @@ def _restart(p: Proc, env: dict[str, str], say) -> None:
     say(f"  {p.name} exited with code {code}: restarted ({p.restarts}), pid {p.popen.pid}")
 
 
+RESTARTED_GRACE = 10.0
+"""After the run's 'done', how long a restarted evaluator or recorder is given to end by itself
+before it is stopped [s]: one that came back around the end may not have heard 'done' (its final
+evaluation or footer takes well under a second when it has)."""
+
 RESTART_LEADER_GRACE = 60.0
 """With --restart, how long nodes whose clock link is faulted wait for a leader that has gone
 before they stop [s] (``FLOCK_LEADER_GRACE``; 3 s otherwise): a restarted leader needs several
@@ -425,9 +430,12 @@ def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say, env: 
 
         def missed_done(p: Proc) -> bool:
             """An evaluator or recorder restarted too late to hear the run's 'done': its liveliness
-            token (declared once its subscriptions are in place) had not come back by then."""
-            token = came.get(p.name, -1.0)
-            return p.restarts > 0 and (token < p.started or token > t_done)
+            token (declared once its subscriptions are in place) came back only after it, or it is
+            still running :data:`RESTARTED_GRACE` s after it (Zenoh may route a new subscription a
+            moment after its token, so a token seen just before 'done' proves nothing)."""
+            if p.restarts == 0:
+                return False
+            return came.get(p.name, -1.0) > t_done or time.monotonic() > t_done + RESTARTED_GRACE
 
         def waiting(p: Proc) -> bool:
             return p.popen.poll() is None and (p.role in ("evaluator", "recorder") or time.time() < t_others)
