@@ -1,5 +1,5 @@
-"""The shared Q-table: header layout, permissions, ownership across processes, Hogwild writers,
-checkpoints and stale-segment housekeeping (shared/qtable.py)."""
+"""The shared Q-table: header layout, permissions, ownership across processes, Hogwild writers
+and stale-segment housekeeping (shared/qtable.py); checkpoints are in test_checkpoint.py."""
 
 from __future__ import annotations
 
@@ -15,8 +15,6 @@ from uuid import uuid4
 import numpy as np
 import pytest
 
-from shared import qtable
-from shared.checkpoint import load_checkpoint
 from shared.qtable import DATA_OFFSET, SHM_DIR, SharedQTable
 from shared.segments import clean_stale, list_segments
 from swarm.grid import Q_SHAPE
@@ -473,108 +471,6 @@ def test_lock_free_writers_lose_updates_but_never_tear(tmp_path):
         _remove(name)
 
 
-# --------------------------------------------------------------------------- checkpoints
-
-
-def test_checkpoint_restore_round_trip_atomic(tmp_path, monkeypatch):
-    name = _name()
-    t = None
-    try:
-        rng = np.random.default_rng(3)
-        init = rng.normal(size=SMALL).astype(np.float32)
-        t = SharedQTable.create(name, "ck-run", shape=SMALL, init=init)
-        t.episode = 17
-        path = tmp_path / "q.npz"
-        assert t.checkpoint(path) == path
-        assert os.listdir(tmp_path) == ["q.npz"]
-
-        ck = load_checkpoint(path)
-        np.testing.assert_array_equal(ck.q, init)
-        assert (ck.run_id, ck.episode, ck.shape, ck.version) == ("ck-run", 17, SMALL, 1)
-        with np.load(path, allow_pickle=False) as z:  # plain arrays only, no pickled objects
-            assert set(z.files) == {"q", "run_id", "episode", "shape", "version"}
-
-        t.q[...] = 0.0
-        t.episode = 0
-        assert t.restore(path) == 17
-        np.testing.assert_array_equal(t.q, init)
-        assert t.episode == 17
-
-        # Overwrite: still one file, new content.
-        t.q[0, 0, 0] = 99.0
-        t.episode = 18
-        t.checkpoint(str(path))
-        assert os.listdir(tmp_path) == ["q.npz"]
-        assert load_checkpoint(path).episode == 18 and load_checkpoint(path).q[0, 0, 0] == 99.0
-
-        # A write that fails half-way leaves the old checkpoint intact and no temporary file.
-        def broken_savez(f, **arrays):
-            f.write(b"PK\x03\x04 half a zip")
-            raise OSError("disk full (simulated)")
-
-        monkeypatch.setattr(qtable.np, "savez", broken_savez)
-        t.episode = 19
-        with pytest.raises(OSError, match="simulated"):
-            t.checkpoint(path)
-        monkeypatch.undo()
-        assert os.listdir(tmp_path) == ["q.npz"]
-        assert load_checkpoint(path).episode == 18
-
-        with SharedQTable.attach(name, shape=SMALL, writer=False) as r, pytest.raises(PermissionError):
-            r.restore(path)
-    finally:
-        if t is not None:
-            t.close()
-            t.unlink()
-        _remove(name)
-
-
-def test_restore_rejects_nan_wrong_shape_wrong_dtype(tmp_path):
-    name = _name()
-    t = None
-    try:
-        t = SharedQTable.create(name, "ck", shape=SMALL, init=1.0)
-        t.episode = 4
-
-        def write(fname, q, shape=None):
-            p = tmp_path / fname
-            np.savez(
-                p, q=q, run_id=np.array("other"), episode=np.array(9, np.uint64),
-                shape=np.array(q.shape if shape is None else shape, np.int64),
-            )  # fmt: skip
-            return p
-
-        bad_q = np.zeros(SMALL, np.float32)
-        bad_q[1, 1, 1] = np.nan
-        inf_q = np.zeros(SMALL, np.float32)
-        inf_q[0, 0, 0] = np.inf
-        cases = [
-            (write("nan.npz", bad_q), "non-finite"),
-            (write("inf.npz", inf_q), "non-finite"),
-            (write("shape.npz", np.zeros((3, 4, 6), np.float32)), "shape"),
-            (write("dtype.npz", np.zeros(SMALL, np.float64)), "float32"),
-            (write("lying.npz", np.zeros(SMALL, np.float32), shape=(60,)), "inconsistent"),
-        ]
-        for path, msg in cases:
-            with pytest.raises(ValueError, match=msg):
-                t.restore(path)
-            assert (t.q == 1.0).all() and t.episode == 4  # untouched
-        missing = tmp_path / "missing.npz"
-        np.savez(missing, q=np.zeros(SMALL, np.float32))
-        with pytest.raises(ValueError, match="lacks"):
-            load_checkpoint(missing)
-
-        good = write("good.npz", np.full(SMALL, 2.0, np.float32))
-        with pytest.raises(ValueError, match="run"):
-            t.restore(good, require_same_run=True)
-        assert t.restore(good) == 9 and (t.q == 2.0).all() and t.episode == 9
-    finally:
-        if t is not None:
-            t.close()
-            t.unlink()
-        _remove(name)
-
-
 # --------------------------------------------------------------------------- housekeeping
 
 
@@ -637,68 +533,5 @@ def test_an_init_that_does_not_fit_is_a_clear_error_and_leaves_no_segment():
         assert t.q[2, 3].tolist() == [0, 1, 2, 3, 4]
         t.close()
         t.unlink()
-    finally:
-        _remove(name)
-
-
-def test_unreadable_checkpoints_are_a_clear_error(tmp_path):
-    import zipfile
-
-    good = tmp_path / "good.npz"
-    name = _name("-ck")
-    t = SharedQTable.create(name, "r", shape=SMALL)
-    try:
-        t.q[1, 1, 1] = 2.5
-        t.checkpoint(good)
-    finally:
-        t.close()
-        t.unlink()
-    data = good.read_bytes()
-    (tmp_path / "trunc.npz").write_bytes(data[: len(data) // 2])
-    (tmp_path / "empty.npz").write_bytes(b"")
-    np.save(tmp_path / "plain.npy", np.zeros(3, np.float32))
-    (tmp_path / "plain.npy").rename(tmp_path / "plain.npz")
-    np.savez(tmp_path / "scalar.npz", q=np.zeros(3, np.float32), run_id=np.array("r"), episode=np.array(1),
-             shape=np.array(3))
-    i = data.index(b"\x93NUMPY")  # flip a byte of the stored table: the zip's CRC no longer holds
-    (tmp_path / "crc.npz").write_bytes(data[:i + 200] + bytes([data[i + 200] ^ 0xFF]) + data[i + 201:])
-    assert zipfile.is_zipfile(tmp_path / "crc.npz")
-    for bad in ("trunc", "empty", "plain", "scalar", "crc"):
-        with pytest.raises(ValueError, match="checkpoint"):
-            load_checkpoint(tmp_path / f"{bad}.npz")
-    assert load_checkpoint(good).q[1, 1, 1] == 2.5
-
-
-def test_a_table_with_nan_is_not_checkpointed_and_the_last_good_one_stays(tmp_path):
-    ck = tmp_path / "ck.npz"
-    name = _name("-nan")
-    t = SharedQTable.create(name, "r", shape=SMALL)
-    try:
-        t.episode = 3
-        t.checkpoint(ck)
-        t.q[0, 0, 0] = np.nan
-        t.episode = 4
-        with pytest.raises(ValueError, match="non-finite"):
-            t.checkpoint(ck)
-    finally:
-        t.close()
-        t.unlink()
-    assert load_checkpoint(ck).episode == 3 and not list(tmp_path.glob(".ck.npz.*.tmp"))
-
-
-def test_the_leader_refuses_an_unreadable_or_misshapen_checkpoint(tmp_path):
-    from nodes.leader import open_table
-    from shared.checkpoint import write_checkpoint
-
-    run = f"rck{os.getpid()}"
-    name = f"flocking-{run}"
-    small = write_checkpoint(tmp_path / "small.npz", np.array([1, 2, 3], np.float32), run, 42)
-    (tmp_path / "trunc.npz").write_bytes(small.read_bytes()[:40])
-    try:
-        with pytest.raises(SystemExit, match=r"holds a table of shape \(3,\)"):
-            open_table(name, run, create=False, resume=True, checkpoint=str(small))
-        with pytest.raises(SystemExit, match="cannot restore from"):
-            open_table(name, run, create=False, resume=True, checkpoint=str(tmp_path / "trunc.npz"))
-        assert not _exists(name)
     finally:
         _remove(name)
