@@ -44,10 +44,16 @@ def run_from_args(args: argparse.Namespace) -> int:
     node.subscribe(node.keys.clock, "clock")
     node.ready()
     curve = []
+    # the snapshot goes into one buffer, allocated once: a fresh 80-MB array at every evaluation
+    # costs its page faults each time (21-366 ms against 12 ms for the copy alone, measured)
+    snap = np.empty_like(table.q)
+
+    def snapshot() -> np.ndarray:
+        np.copyto(snap, table.q)  # a consistent copy; learners keep writing meanwhile
+        return snap
 
     def evaluate(episode: int) -> np.ndarray:
-        snap = np.array(table.q)  # a consistent copy; learners keep writing meanwhile
-        g = ev.gamma_q(snap)
+        g = ev.gamma_q(snapshot())
         point = {"episode": episode, "gamma_ave": float(g.mean()), "sigma": float(g.std(ddof=1)), "n": int(g.size)}
         curve.append(point)
         node.put(node.keys.gamma, "gamma", node=node.name, **point)
@@ -67,7 +73,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             if curve and curve[-1]["episode"] == m["episode"]:
                 # stopped in the middle of an episode whose start was evaluated: that point stays the
                 # curve's last; the final table is flown for the t-tests only
-                final = ev.gamma_q(np.array(table.q))
+                final = ev.gamma_q(snapshot())
             else:
                 final = evaluate(m["episode"])
             break

@@ -449,33 +449,62 @@ def _messages(path: Path, topic: str) -> list[tuple[int, dict]]:
     return td.messages if td is not None else []
 
 
+# --- swarm up in the background: restarts, its leader dying, an evaluator back too late, signals ---
+SMALL = ("--followers", "2", "--planner-agents", "0", "--no-recorder")
+
+
+def _up(run: str, tmp: Path, *extra: str, base: tuple[str, ...] = SMALL) -> tuple[subprocess.Popen, list[str]]:
+    """``swarm up`` in the background (two followers, no planner, no recorder unless ``base``
+    says otherwise); its standard error is collected line by line."""
+    cmd = [sys.executable, "-m", "swarm_cli.main", "up", *base, "--run", run, "--out", str(tmp), "--json", *extra]
+    up = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    up.reader = threading.Thread(target=lambda: lines.extend(up.stderr), daemon=True)  # type: ignore[attr-defined]
+    up.reader.start()  # type: ignore[attr-defined]
+    return up, lines
+
+
+def _gammas_seen(lines: list[str]) -> set[int]:
+    """The episodes whose Γ swarm up printed live (it hears the evaluator once Zenoh's gossip has
+    linked their sessions, so not always from episode 0 on)."""
+    return {int(m.group(1)) for ln in list(lines) if (m := re.match(r"\s*episode\s+(\d+)\s+Γ_Ave", ln))}
+
+
+def _finish(up: subprocess.Popen, timeout: float) -> str:
+    """Its standard output once it has ended (stopped after ``timeout`` s), all of its standard error read."""
+    out: list[str] = []
+    th = threading.Thread(target=lambda: out.append(up.stdout.read()), daemon=True)
+    th.start()
+    try:
+        up.wait(timeout)
+    except subprocess.TimeoutExpired:
+        up.send_signal(signal.SIGTERM)
+        try:
+            up.wait(30)
+        except subprocess.TimeoutExpired:
+            up.kill()
+    th.join(30)
+    up.reader.join(30)  # type: ignore[attr-defined]
+    return out[0] if out else ""
+
+
 def test_swarm_up_restarts_crashed_nodes_and_the_run_completes(tmp_path):
     """`swarm up --restart 1`: a follower, the leader and the recorder killed in the middle of the
     run are started again (the leader with --resume, the recorder with --new-file), the run
     ends with every episode flown, and nothing is left behind."""
     run, episodes = f"sup{os.getpid()}", 12
-    cmd = [sys.executable, "-m", "swarm_cli.main", "up", "--episodes", str(episodes), "--followers", "2",
-           "--planner-agents", "2000", "--clock", "realtime", "--speed", "40", "--restart", "1", "--run", run,
-           "--out", str(tmp_path), "--json"]
-    up = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    lines: list[str] = []
-    reader = threading.Thread(target=lambda: lines.extend(up.stderr), daemon=True)
-    reader.start()
+    up, lines = _up(run, tmp_path, "--episodes", str(episodes), "--planner-agents", "2000", "--clock", "realtime",
+                    "--speed", "40", "--restart", "1", base=("--followers", "2"))
     try:
         _wait(lambda: any(f"episode 3/{episodes} done" in ln for ln in lines), 120, "episode 3 to end")
         for node in ("follower-1", "recorder"):
             os.kill(pid_of(run, node), signal.SIGKILL)
         _wait(lambda: sum("restarted (1)" in ln for ln in lines) == 2, 30, "two restarts")
         os.kill(pid_of(run, "leader"), signal.SIGKILL)
-        out, _ = up.communicate(timeout=180)
-    finally:
-        if up.poll() is None:  # a failed test: the launcher stops its nodes and removes the table
-            up.send_signal(signal.SIGTERM)
-            try:
-                up.wait(30)
-            except subprocess.TimeoutExpired:
-                up.kill()
-    reader.join(10)
+    except BaseException:
+        _finish(up, 0)  # a failed test: the launcher, stopped at once, stops its nodes and removes the table
+        raise
+    out = _finish(up, 180)
     assert up.returncode == 0, "".join(lines)[-3000:]
     s = json.loads(out.strip().splitlines()[-1])
     assert s["restarts"] == {"leader": 1, "recorder": 1, "evaluator": 0, "planner": 0, "follower-0": 0,
@@ -541,42 +570,6 @@ def test_swarm_up_gives_its_nodes_time_for_a_restarted_leader():
     assert node_env(UpConfig(restart=1), {"FLOCK_LEADER_GRACE": "7"})["FLOCK_LEADER_GRACE"] == "7"
     env = node_env(UpConfig(wire="json"), {"PATH": "/bin"})
     assert env["FLOCK_WIRE"] == "json" and env["PATH"] == "/bin" and env["PYTHONUNBUFFERED"] == "1"
-
-
-# --- swarm up when its leader dies, when an evaluator comes back too late, on repeated signals ---
-def _up(run: str, tmp: Path, *extra: str) -> tuple[subprocess.Popen, list[str]]:
-    """``swarm up`` in the background; its standard error is collected line by line."""
-    cmd = [sys.executable, "-m", "swarm_cli.main", "up", "--followers", "2", "--planner-agents", "0", "--no-recorder",
-           "--run", run, "--out", str(tmp), "--json", *extra]
-    up = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    lines: list[str] = []
-    up.reader = threading.Thread(target=lambda: lines.extend(up.stderr), daemon=True)  # type: ignore[attr-defined]
-    up.reader.start()  # type: ignore[attr-defined]
-    return up, lines
-
-
-def _gammas_seen(lines: list[str]) -> set[int]:
-    """The episodes whose Γ swarm up printed live (it hears the evaluator once Zenoh's gossip has
-    linked their sessions, so not always from episode 0 on)."""
-    return {int(m.group(1)) for ln in list(lines) if (m := re.match(r"\s*episode\s+(\d+)\s+Γ_Ave", ln))}
-
-
-def _finish(up: subprocess.Popen, timeout: float) -> str:
-    """Its standard output once it has ended (stopped after ``timeout`` s), all of its standard error read."""
-    out: list[str] = []
-    th = threading.Thread(target=lambda: out.append(up.stdout.read()), daemon=True)
-    th.start()
-    try:
-        up.wait(timeout)
-    except subprocess.TimeoutExpired:
-        up.send_signal(signal.SIGTERM)
-        try:
-            up.wait(30)
-        except subprocess.TimeoutExpired:
-            up.kill()
-    th.join(30)
-    up.reader.join(30)  # type: ignore[attr-defined]
-    return out[0] if out else ""
 
 
 def test_swarm_up_fails_fast_when_its_leader_dies_with_no_restart_left(tmp_path):
