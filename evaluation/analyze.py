@@ -223,16 +223,15 @@ def _tick_gaps(messages: list[tuple[int, dict[str, Any]]], schema: str | None = 
         starts = [ts for ts, _ in flights.get(e, ())]
         fl = max(0, bisect.bisect_right(starts, t) - 1)
         groups[(e, fl, m.get("agent"), m.get("follower"))].append((t, m["tick"]))
-    if schema in ("leader_state", "transition") and steps is not None:  # flights the leader's streams missed entirely
-        agents = {m.get("agent") for _, m in messages} if schema == "transition" else {None}
-        if schema == "transition" and agents != {"leader"}:
-            agents = set()  # a follower's transitions: no flight is owed
+    # the leader's streams (its state, its transitions) owe every flight its ticks: a flight they
+    # missed entirely is all missing; a follower's streams owe none (it may have left or joined late)
+    owing = schema == "leader_state" or (schema == "transition" and {m.get("agent") for _, m in messages} == {"leader"})
+    if owing and steps is not None:
+        agent, follower = (None, None) if schema == "leader_state" else ("leader", 0)
         for e, fls in flights.items():
-            for fl, _ in enumerate(fls):
-                for agent in agents:
-                    key = (e, fl, agent, 0 if schema == "transition" else None)
-                    if not any(k[:3] == key[:3] for k in groups):
-                        groups[key] = []
+            for fl in range(len(fls)):
+                if not any(k[:3] == (e, fl, agent) for k in groups):
+                    groups[(e, fl, agent, follower)] = []
     missing = dup = back = 0
     jumps: list[dict[str, Any]] = []
 

@@ -455,9 +455,18 @@ def test_gaps_follow_the_clocks_flights(tmp_path):
         feed(K.leader_state, encode("leader_state", RUN, **leader_fields(k, e)))
         feed(K.ack("f1"), encode("ack", RUN, node="f1", episode=e, tick=k, followers=1, learning=1))
 
+    def moves(e: int, follower: bool = False) -> None:  # the leader's transitions, or a follower's
+        for k in range(30):
+            f = {**transition_fields(k), "episode": e}
+            if follower:
+                f.update(node="f1", agent="follower", follower=1)
+            feed(K.leader_transition if not follower else K.follower_transition("f1"), encode("transition", RUN, **f))
+
     feed(K.clock, _clock(0, "start"))
     for k in range(25):  # ticks 25..30 lost
         state(0, k)
+    moves(0)
+    moves(0, follower=True)
     feed(K.clock, _clock(0, "end"))
     feed(K.clock, _clock(1, "start"))  # nothing of episode 1
     feed(K.clock, _clock(1, "end"))
@@ -483,6 +492,11 @@ def test_gaps_follow_the_clocks_flights(tmp_path):
     a = res["gaps"][K.ack("f1")]  # a follower absent from a whole episode owes it nothing
     assert a["missing_ticks"] == 6 + 6 + 3 and a["duplicates"] == 0
     assert "tick 24 -> 31 (6 missing)" in format_report(res)
+    # the leader's transitions owe ticks 0..29 to every flight that ended: episodes 1, 2 and the
+    # second flight of 3 (the first, cut short by the leader's death, owes what it can be shown to)
+    lt = res["gaps"][K.leader_transition]
+    assert lt["missing_ticks"] == 30 * 3 and lt["duplicates"] == 0
+    assert res["gaps"][K.follower_transition("f1")]["missing_ticks"] == 0  # a follower's owe nothing
 
 
 def test_rates_are_intervals_per_second_and_nodes_are_who_sent(tmp_path):
