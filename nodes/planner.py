@@ -49,7 +49,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     node = Node(args, "planner")
     table = attach_table(args.table, args.run, 30.0)
     tr = Trainer(model, cfg, q=table.q)
-    node.subscribe(node.keys.transitions, "transition")
+    for key in (node.keys.leader_transition, node.keys.follower_transitions):
+        node.subscribe(key, "transition")
     node.subscribe(node.keys.clock, "clock")
     tr.warm_up_planner()  # compile (or load) the planner's kernels before its first pass is timed
     node.ready()

@@ -76,8 +76,11 @@ class Keys:
         return f"{self.base}/follower/*/ack"
 
     @property
-    def transitions(self) -> str:
-        return f"{self.base}/*/**/transition"
+    def follower_transitions(self) -> str:
+        """Every follower's transitions (with :attr:`leader_transition`, what the planner learns
+        from). Not ``*/**/transition``: that would match ``status/transition`` and
+        ``links/transition`` too, the keys of a node named ``transition``."""
+        return f"{self.base}/follower/*/transition"
 
     @property
     def gamma(self) -> str:
@@ -107,7 +110,9 @@ def schema_of(key: str) -> str:
     if tuple(rest) in table:
         return table[tuple(rest)]
     if len(rest) == 3 and rest[0] == "follower":
-        return {"state": "follower_state", "transition": "transition", "ack": "ack"}[rest[2]]
+        schema = {"state": "follower_state", "transition": "transition", "ack": "ack"}.get(rest[2])
+        if schema is not None:
+            return schema
     if len(rest) == 2 and rest[0] == "status":
         return "status"
     if len(rest) == 2 and rest[0] == "links":
@@ -116,9 +121,10 @@ def schema_of(key: str) -> str:
 
 
 def node_of(key: str) -> str:
-    """The publishing node of a data key (``leader``, ``evaluator``, or the node segment)."""
-    parts = key.split("/")
-    rest = parts[2:]
+    """The publishing node of a data key (``leader``, ``evaluator``, or the node segment);
+    raises ValueError for a key that is not one (as :func:`schema_of` does)."""
+    schema_of(key)
+    rest = key.split("/")[2:]
     if rest[0] in ("follower", "status", "links"):
         return rest[1]
     if rest[0] in ("leader", "clock"):

@@ -70,7 +70,12 @@ def _num(lo: float | None = None, hi: float | None = None) -> dict[str, Any]:
     return d
 
 
-def _int(lo: int | None = 0, hi: int | None = None) -> dict[str, Any]:
+INT_MAX = 2 ** 63 - 1
+"""The largest integer a message may carry in any integer field (int64, as TOML and the
+kernels take them): a larger one would overflow where a node uses it."""
+
+
+def _int(lo: int | None = 0, hi: int | None = INT_MAX) -> dict[str, Any]:
     d: dict[str, Any] = {"type": "integer"}
     if lo is not None:
         d["minimum"] = lo
@@ -83,7 +88,8 @@ POS = _num(-1e7, 1e7)
 ANGLE = _num(-2 * math.pi - 1e-9, 2 * math.pi + 1e-9)
 ROLL = _int(0, 4)
 REL = _int(0, 2)
-COMMON = {"schema": {"type": "string"}, "v": _int(1, None), "run": {"type": "string", "pattern": RUN_PATTERN}}
+COMMON = {"schema": {"type": "string"}, "v": {"type": "integer", "const": VERSION},
+          "run": {"type": "string", "pattern": RUN_PATTERN}}
 NODE = {"type": "string", "pattern": NODE_PATTERN}
 LINKS_PER_MESSAGE = 100
 """Links per ``link_counts`` message (a node with more links publishes several)."""
@@ -101,7 +107,7 @@ delivered (repeated and out-of-order (episode, tick) identities)."""
 
 
 def _schema(name: str, title: str, props: dict[str, Any]) -> dict[str, Any]:
-    allp = {**COMMON, **props}
+    allp = {**COMMON, "schema": {"type": "string", "const": name}, **props}
     return {"$schema": "https://json-schema.org/draft/2020-12/schema", "$id": f"flocking/{name}/v{VERSION}",
             "title": title, "type": "object", "properties": allp, "required": sorted(allp),
             "additionalProperties": False}
@@ -135,8 +141,18 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "node": NODE, "role": {"type": "string", "enum": ["leader", "follower", "planner", "evaluator", "recorder",
                                                           "router", "launcher"]},
         "pid": _int(), "state": {"type": "string", "enum": ["starting", "running", "stopping", "stopped"]},
-        "counters": {"type": "object", "additionalProperties": {"type": "number"}}, "time": _num(0, None)}),
+        "counters": {"type": "object", "additionalProperties": {"type": "number"},
+                     "propertyNames": {"maxLength": 64}}, "time": _num(0, None)}),
 }
+
+
+def _finite(value: int | float) -> bool:
+    """A finite float64: NaN, ±inf and an integer beyond float64's range (a JSON literal of
+    hundreds of digits, on which math.isfinite raises OverflowError) are not."""
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
 
 
 @functools.cache
@@ -152,7 +168,7 @@ def _check(value: Any, spec: dict[str, Any], path: str) -> None:
     elif t == "number":
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise MessageError(f"{path}: expected a number, got {type(value).__name__}")
-        if not math.isfinite(value):
+        if not _finite(value):
             raise MessageError(f"{path}: not finite")
     elif t == "string":
         if not isinstance(value, str):
@@ -189,10 +205,13 @@ def _check(value: Any, spec: dict[str, Any], path: str) -> None:
                 if k in props:
                     _check(v, props[k], f"{path}.{k}")
         elif isinstance(spec.get("additionalProperties"), dict):
+            max_key = spec.get("propertyNames", {}).get("maxLength")
             for k, v in value.items():
-                if not isinstance(k, str) or len(k) > 64:
+                if not isinstance(k, str) or (max_key is not None and len(k) > max_key):
                     raise MessageError(f"{path}: bad key")
                 _check(v, spec["additionalProperties"], f"{path}.{k}")
+    if "const" in spec and value != spec["const"]:
+        raise MessageError(f"{path}: {value!r} is not {spec['const']!r}")
     if t in ("integer", "number"):
         if "minimum" in spec and value < spec["minimum"]:
             raise MessageError(f"{path}: {value} below {spec['minimum']}")
@@ -213,6 +232,14 @@ def _compile(spec: dict[str, Any]) -> Callable[[Any], None]:
     check that both accept and reject the same messages with the same words."""
     t = spec.get("type")
     lo, hi = spec.get("minimum"), spec.get("maximum")
+    if "const" in spec:  # the message's schema and version, checked by validate() before the fields
+        inner, const = _compile({k: v for k, v in spec.items() if k != "const"}), spec["const"]
+
+        def with_const(value: Any) -> None:
+            inner(value)
+            if value != const:
+                raise _Bad("", f"{value!r} is not {const!r}")
+        return with_const
 
     def bounds(value: Any) -> None:
         if lo is not None and value < lo:
@@ -230,7 +257,7 @@ def _compile(spec: dict[str, Any]) -> Callable[[Any], None]:
             c = value.__class__
             if c is not float and c is not int and (isinstance(value, bool) or not isinstance(value, (int, float))):
                 raise _Bad("", f"expected a number, got {type(value).__name__}")
-            if not math.isfinite(value):
+            if not _finite(value):
                 raise _Bad("", "not finite")
             bounds(value)
     elif t == "string":
@@ -288,6 +315,7 @@ def _compile(spec: dict[str, Any]) -> Callable[[Any], None]:
     elif t == "object":
         values = spec.get("additionalProperties")
         each = _compile(values) if isinstance(values, dict) else None
+        max_key = spec.get("propertyNames", {}).get("maxLength")
 
         def check(value: Any) -> None:
             if not isinstance(value, dict):
@@ -295,7 +323,7 @@ def _compile(spec: dict[str, Any]) -> Callable[[Any], None]:
             if each is None:
                 return
             for k, v in value.items():
-                if not isinstance(k, str) or len(k) > 64:
+                if not isinstance(k, str) or (max_key is not None and len(k) > max_key):
                     raise _Bad("", "bad key")
                 try:
                     each(v)
@@ -601,7 +629,9 @@ def decode(data: bytes | bytearray | memoryview, schema: str, run: str | None = 
         return validate(_unpack(data, schema, run), schema, run)
     try:
         obj = json.loads(bytes(data).decode("utf-8"), parse_constant=_reject_constant)
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+    except MessageError:
+        raise
+    except (ValueError, RecursionError) as exc:  # not UTF-8, not JSON, or an integer literal past Python's digit limit
         raise MessageError(f"not UTF-8 JSON: {exc}") from None
     return validate(obj, schema, run)
 

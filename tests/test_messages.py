@@ -88,6 +88,45 @@ def test_link_rows_are_checked_item_by_item():
     assert decode(json.dumps({**good, "links": []}).encode(), "link_counts", RUN)["links"] == []
 
 
+def test_numbers_past_float64_and_integers_past_int64_are_message_errors():
+    """A JSON literal of hundreds of digits (math.isfinite raises OverflowError on it) or
+    thousands (past Python's digit limit, a ValueError), or an integer beyond int64, is dropped
+    and counted like any invalid message, in a number field, an integer field or a counter."""
+    from shared.messages import INT_MAX
+
+    def raw(schema: str, key: str, literal: str) -> bytes:
+        good = {"schema": schema, "v": VERSION, "run": RUN, **VALID[schema], key: 0}
+        return json.dumps(good).replace(f'"{key}": 0', f'"{key}": {literal}').encode()
+
+    for key in ("x", "episode", "time"):
+        for literal in ("1" + "0" * 400, "-" + "9" * 400, "1" + "0" * 5000):
+            with pytest.raises(MessageError):
+                decode(raw("leader_state", key, literal), "leader_state", RUN)
+    with pytest.raises(MessageError, match="above"):
+        decode(raw("leader_state", "episode", str(INT_MAX + 1)), "leader_state", RUN)
+    assert decode(raw("leader_state", "time", str(INT_MAX + 1)), "leader_state", RUN)["time"] == INT_MAX + 1
+    assert decode(raw("leader_state", "episode", str(INT_MAX)), "leader_state", RUN)["episode"] == INT_MAX
+    status = {"schema": "status", "v": VERSION, "run": RUN, **VALID["status"]}
+    body = json.dumps({**status, "counters": {"a": 0}}).replace('"a": 0', '"a": ' + "9" * 400).encode()
+    with pytest.raises(MessageError, match="not finite"):
+        decode(body, "status", RUN)
+    with pytest.raises(MessageError, match="bad key"):
+        decode(json.dumps({**status, "counters": {"k" * 65: 1.0}}).encode(), "status", RUN)
+
+
+def test_the_channel_schemas_pin_the_schema_name_and_version():
+    """A generic JSON Schema validator reading a recording's channel schemas refuses another
+    version or another schema's name, as decode() does."""
+    for name, doc in SCHEMAS.items():
+        assert doc["properties"]["schema"]["const"] == name and doc["properties"]["v"]["const"] == VERSION
+    from shared.messages import _check
+
+    good = {"schema": "gamma", "v": VERSION, "run": RUN, **VALID["gamma"]}
+    for bad in ({**good, "v": 2}, {**good, "schema": "clock"}):
+        with pytest.raises(MessageError, match="is not"):
+            _check(bad, SCHEMAS["gamma"], "gamma")
+
+
 def test_encode_refuses_invalid_fields():
     with pytest.raises(MessageError):
         encode("leader_state", RUN, **{**VALID["leader_state"], "x": math.nan})
@@ -127,6 +166,16 @@ def test_mutated_valid_messages_raise_only_message_errors(schema, data):
 
 def test_keys_name_their_schema_and_node():
     k = Keys("run-1")
+    for bad in ("flock/r/follower/x/bogus", "flock/r", "flock/r/alive/leader/leader", "other/r/clock"):
+        with pytest.raises(ValueError):
+            schema_of(bad)
+        with pytest.raises(ValueError):
+            node_of(bad)
+    import zenoh  # the planner's transition keys match no status or link counts, whatever a node's name
+
+    for other in (k.status("transition"), k.links("transition"), k.ack("transition"), k.follower_state("x")):
+        assert not zenoh.KeyExpr(k.follower_transitions).intersects(zenoh.KeyExpr(other)), other
+    assert zenoh.KeyExpr(k.follower_transitions).intersects(zenoh.KeyExpr(k.follower_transition("transition")))
     assert schema_of(k.leader_state) == "leader_state" and node_of(k.leader_state) == "leader"
     assert schema_of(k.follower_state("f3")) == "follower_state" and node_of(k.follower_state("f3")) == "f3"
     assert schema_of(k.ack("f3")) == "ack" and schema_of(k.gamma) == "gamma" and schema_of(k.clock) == "clock"
