@@ -106,8 +106,50 @@ delivered, what is still in flight (pending), and what the receiver observed in 
 delivered (repeated and out-of-order (episode, tick) identities)."""
 
 
+_WALL = "the sender's wall clock when it sent the message, Unix time [s]"
+_CMD = "0 −15°, 1 hold, 2 +15°, relative to the roll"
+DESCRIPTIONS: dict[str, str] = {
+    "schema": "the schema's name", "v": "the schema's version", "run": "the run id; must equal the receiver's",
+    "node": "the sending node's name (in the binary encoding: the header's node name)",
+    "episode": "the episode, from 0", "tick": "the tick k within the episode, 0..steps",
+    "x": "position, world frame [m]", "y": "position, world frame [m]", "psi": "heading ψ [rad]",
+    "roll": "roll index on C: 0 −30°, 1 −15°, 2 0°, 3 +15°, 4 +30°",
+    "leader_state.command": f"the roll command r_l,k the leader holds over [k, k+1): {_CMD}",
+    "leader_state.time": _WALL, "status.time": _WALL, "link_counts.time": _WALL,
+    "follower": "the follower UAV's global id", "transition.follower": "the follower UAV's global id (0 in the "
+    "leader's transitions)",
+    "z1": "cos ψ_l·Δx + sin ψ_l·Δy, with (Δx, Δy) the follower's position minus the leader's [m]",
+    "z2": "−sin ψ_l·Δx + cos ψ_l·Δy [m]",
+    "z3": "the follower's heading minus the leader's, wrapped to [−π, π) [rad]",
+    "cost": "g(z) of (3.7)–(3.10)",
+    "follower_state.learning": "whether the UAV still learns this episode (false once it has left X²)",
+    "leader_tick": "the tick of the newest leader broadcast the follower holds",
+    "staleness": "ticks since that broadcast (0 on a lossless link)",
+    "agent": "whose transition: \"leader\" or \"follower\" (binary: 0 or 1)",
+    "transition.tick": "the tick at which the step began", "action": f"the action of the step: {_CMD}",
+    "x2": "position after the step [m]", "y2": "position after the step [m]", "psi2": "heading after the step [rad]",
+    "end_roll": "the roll angle φ′ at the end of the step [rad] (an angle, not an index on C)",
+    "ack.followers": "UAVs the node flies", "ack.learning": "how many of them still learn this episode",
+    "clock.tick": "0 at start, steps at end and done", "phase": "start: the episode begins; end: it ended; done: "
+    "the run is over (episode: the episodes flown)", "episodes": "episodes of the run", "steps": "steps per episode",
+    "clock.followers": "follower nodes the leader waits for", "gamma.episode": "the episode at whose start the "
+    "table was evaluated", "gamma_ave": "Γ_Ave (4.1) of the table's greedy policy", "sigma": "σ of Γ (ddof = 1)",
+    "n": "trajectories flown", "link_counts.role": "the sending node's role", "seed": "the fault configuration's "
+    "seed", "final": "the last report, sent as the node leaves", "links": "the node's receiving links (rows below)",
+    "status.role": "the sending node's role", "pid": "its process id", "state": "its state",
+    "counters": "its counters by name (node-specific)",
+}
+"""What each field means: ``"<schema>.<field>"`` where a field means something of its own in
+that schema, else ``"<field>"``. Copied into :data:`SCHEMAS` (``description``)."""
+
+
 def _schema(name: str, title: str, props: dict[str, Any]) -> dict[str, Any]:
     allp = {**COMMON, "schema": {"type": "string", "const": name}, **props}
+    for field, spec in allp.items():
+        text = DESCRIPTIONS.get(f"{name}.{field}", DESCRIPTIONS.get(field))
+        if text is None:  # pragma: no cover - a field added without saying what it means
+            raise AssertionError(f"no description for {name}.{field}")
+        allp[field] = {**spec, "description": text}
     return {"$schema": "https://json-schema.org/draft/2020-12/schema", "$id": f"flocking/{name}/v{VERSION}",
             "title": title, "type": "object", "properties": allp, "required": sorted(allp),
             "additionalProperties": False}
@@ -639,3 +681,71 @@ def decode(data: bytes | bytearray | memoryview, schema: str, run: str | None = 
 def _reject_constant(name: str) -> float:
     raise MessageError(f"non-finite number {name} in message")
 
+
+
+# --- the field tables of docs/emulator.md -----------------------------------------------
+
+def _bound(v: float) -> str:
+    for val, text in ((2 * math.pi, "2π"), (math.pi / 2, "π/2")):
+        if abs(abs(v) - val) < 1e-6:
+            return ("−" if v < 0 else "") + text
+    return f"{v:g}".replace("-", "−").replace("e+0", "e").replace("e+", "e")
+
+
+def _values(spec: dict[str, Any]) -> str:
+    """The values a field may take, as the documentation writes them."""
+    t = spec.get("type")
+    if "const" in spec:
+        return f"`{json.dumps(spec['const'])}`"
+    if "enum" in spec:
+        return ", ".join(f"`{json.dumps(v)}`" for v in spec["enum"])
+    if t in ("integer", "number"):
+        lo, hi = spec.get("minimum"), spec.get("maximum")
+        if hi is None or hi == INT_MAX:
+            return "" if lo is None else f"≥ {_bound(lo)}"
+        if lo is not None and lo == -hi and t == "number":
+            return f"±{_bound(hi)}" if not abs(hi - 2 * math.pi) < 1e-6 else "±2π (+1e−9)"
+        return f"{_bound(lo)}..{_bound(hi)}" if t == "integer" else f"[{_bound(lo)}, {_bound(hi)}]"
+    if t == "string" and "pattern" in spec:
+        return f"`{spec['pattern']}`"
+    if t == "string" and "maxLength" in spec:
+        return f"≤ {spec['maxLength']} characters"
+    if t == "array":
+        return f"≤ {spec['maxItems']} rows"
+    if t == "object":
+        return f"keys ≤ {spec['propertyNames']['maxLength']} characters"
+    return ""
+
+
+def field_tables() -> str:
+    """The Markdown tables of every schema's fields (name, JSON type, values, binary struct code,
+    meaning), as docs/emulator.md holds them (``python -m shared.messages`` prints them; a test
+    checks that the documentation matches)."""
+    out = []
+    for name, doc in SCHEMAS.items():
+        codes = dict(BINARY_LAYOUTS.get(name, ()))
+        out += [f"**`{name}`**: {doc['title']}.", "", "| field | JSON type | values | binary | meaning |",
+                "|---|---|---|---|---|"]
+        for field, spec in doc["properties"].items():
+            t = spec["type"] if spec["type"] != "object" else "object of numbers"
+            if name in BINARY_LAYOUTS:
+                binary = f"`{codes[field]}`" if field in codes else ("header" if field != "schema" else "header code")
+            else:
+                binary = "–"
+            out.append(f"| `{field}` | {t} | {_values(spec)} | {binary} | {spec['description']} |")
+        out.append("")
+    out += ["**A row of `link_counts.links`**: one receiving link.", "", "| field | JSON type | values | meaning |",
+            "|---|---|---|---|"]
+    row_meaning = {"key": "the concrete key received", "rule": "the fault rule that matched it (\"\" for a clean "
+                   "link)", "unit": "the unit of its delays", "offered": "messages offered to the link",
+                   "dropped": "dropped by it", "delivered": "delivered by it", "duplicated": "extra copies it "
+                   "delivered", "reordered": "delivered out of order by it", "delayed": "delivered late by it",
+                   "pending": "held back, still in flight", "seen_duplicates": "repeated (episode, tick) "
+                   "identities the receiver saw", "seen_out_of_order": "out-of-order identities the receiver saw"}
+    for field, spec in LINK_ROW["properties"].items():
+        out.append(f"| `{field}` | {spec['type']} | {_values(spec)} | {row_meaning[field]} |")
+    return "\n".join(out) + "\n"
+
+
+if __name__ == "__main__":
+    print(field_tables(), end="")
