@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from swarm.lockstep import FollowerBatch
+from swarm.lockstep import LEARNS, FollowerBatch
 from swarm.params import model_by_name
 from swarm.trainer import LearnerConfig, Trainer
 
@@ -109,7 +109,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             st["ticks"] += 1
             # the acknowledgement first: it is all the leader waits for, the samples follow
             node.put(ack_key, "ack", node=node.name, episode=e, tick=k, followers=args.count,
-                     learning=int(np.count_nonzero(batch.ints[:, 1])))
+                     learning=int(np.count_nonzero(batch.ints[:, LEARNS])))
             # the samples only if someone listens (recorder, planner, a plain subscriber): building and
             # validating them is a third of a tick's Python, and Zenoh would route them nowhere
             send_state, send_tr = node.heard(state_key), node.heard(trans_key)
@@ -119,7 +119,7 @@ def run_from_args(args: argparse.Namespace) -> int:
                     node.put(state_key, "follower_state", node=node.name, follower=int(fid), episode=e, tick=k,
                              x=float(batch.xs[j, 0]), y=float(batch.xs[j, 1]), psi=_wrap(float(batch.xs[j, 2])),
                              roll=int(batch.ints[j, 0]), z1=float(z[0]), z2=float(z[1]), z3=float(z[2]),
-                             cost=float(z[3]), learning=bool(batch.ints[j, 1]), leader_tick=int(newest["tick"]),
+                             cost=float(z[3]), learning=bool(batch.ints[j, LEARNS]), leader_tick=int(newest["tick"]),
                              staleness=int(stale))
                 r = batch.out_tr[j]
                 if send_tr and not math.isnan(r[0]):

@@ -12,7 +12,8 @@ the others' updates as they land.
 
 The same kernels fly either the true stochastic model (the tabulated step of
 :mod:`swarm.transition`) or, for the planner, the learned internal model of
-:mod:`swarm.dyna` (3.23)–(3.25).
+(3.23)–(3.25) (:func:`model_step`; the models are :class:`swarm.trainer.InternalModel`, learned
+by :func:`learn_model`).
 
 Random numbers come from the counter-based generator of :mod:`swarm.rng`, keyed by
 (seed, episode, role), so a follower's draws do not depend on threads or scheduling.
@@ -200,15 +201,15 @@ def _prefetch_disp(dflat, p, lo, hi, i, s, s0, inv_ds, n_bank, n_speed):
 
 # columns of a group's per-follower state in follower_episodes
 _X, _Y, _PSI, _S, _EX, _EY, _EP, _COST = range(8)            # float: pose, next step's draws, pending cost
-_P, _ROW, _LO, _HI, _PROW, _PA, _PLO, _PHI, _I, _PEND, _NTR = range(11)  # int
+_P, _ROW, _LO, _HI, _PROW, _PA, _PLO, _PHI, _I, _PEND, _NTR, _LRN = range(12)  # int (_LRN: still learning)
 _NONE, _LEARN, _LEARN_LAST = 0, 1, 2                          # pending update of the previous step
 
 
 @nb.njit(cache=True, parallel=True, nogil=True, error_model="numpy")
 def follower_episodes(qt, f0, f1, key_u, key_n, steps, leader, use_model, disp, t_end, end_roll, s0, inv_ds,
                       eta0, g, s_mean, s_sd, eta_mean, eta_sd, n_bank, sub, counts, kind, b1, b2, beta, gamma, lam,
-                      epsilon, mode, alpha_static, rho, power, floor, trace_len, exit_update, start_lo, start_hi,
-                      width, record, stats):
+                      epsilon, mode, alpha_static, rho, power, floor, trace_len, exit_update, fly_out, start_lo,
+                      start_hi, width, record, stats):
     """Followers f0..f1−1 each fly and learn one episode against ``leader`` (Hogwild on ``qt``).
 
     Followers go in groups of ``width`` (f0, f0 + width, …), in parallel over groups. Within a
@@ -225,7 +226,10 @@ def follower_episodes(qt, f0, f1, key_u, key_n, steps, leader, use_model, disp, 
     checks both the declaration and that another thread runs during a pass).
 
     ``record`` (n_rec, steps, 9) receives (x, y, ψ, p, a, x', y', ψ', φ') of the first n_rec
-    followers for model learning (NaN where a follower no longer flies). Followers start uniformly
+    followers for model learning (NaN where a follower no longer flies). A follower stops learning
+    once it leaves X² (the perimeter rule, after the update of the step that left with
+    ``exit_update``); a recorded one then flies on to the episode's end when ``fly_out``, so that
+    its transitions keep feeding the model, and the others stop flying. Followers start uniformly
     over X² when ``start_hi < 0``, else uniformly over start_lo ≤ ρ ≤ start_hi (swarm.starts).
     ``stats`` (f1 − f0, 3) receives per follower: updates made, steps flown, summed cost.
     """
@@ -250,7 +254,7 @@ def follower_episodes(qt, f0, f1, key_u, key_n, steps, leader, use_model, disp, 
         g0 = f0 + grp * width
         n = min(width, f1 - g0)
         xs = np.empty((n, 8))
-        ints = np.zeros((n, 11), dtype=np.int64)
+        ints = np.zeros((n, 12), dtype=np.int64)
         active = np.ones(n, dtype=np.bool_)
         traces = np.empty((n, trace_len), dtype=np.int64)
         for j in range(n):
@@ -262,6 +266,7 @@ def follower_episodes(qt, f0, f1, key_u, key_n, steps, leader, use_model, disp, 
             prefetch(qt, row + 2)  # a row may straddle two cache lines
             lo, hi = action_range(p)
             ints[j, _P], ints[j, _ROW], ints[j, _LO], ints[j, _HI] = p, row, lo, hi
+            ints[j, _LRN] = 1
             if not use_model:
                 i, s, ex, ey, ep = step_draws(key_u, key_n, f * (steps + 1) * SLOTS_PER_STEP, disturbed, s_mean,
                                               s_sd, eta_mean, eta_sd, n_bank)
@@ -295,8 +300,10 @@ def follower_episodes(qt, f0, f1, key_u, key_n, steps, leader, use_model, disp, 
                                            lam, mode, alpha_static, rho, power, floor)
                     stats[f - f0, 0] += 1.0
                     if pend == _LEARN_LAST:
-                        active[j] = False
-                        continue
+                        if not (fly_out and f - f0 < n_rec):
+                            active[j] = False
+                            continue
+                        ints[j, _PEND] = _NONE  # flies on, learning no more
                 if k == steps:
                     continue
                 ctr = (f * (steps + 1) + k) * SLOTS_PER_STEP
@@ -341,14 +348,16 @@ def follower_episodes(qt, f0, f1, key_u, key_n, steps, leader, use_model, disp, 
                 cost = cost_g(n1, n2, n3, b1, b2, beta)
                 stats[f - f0, 2] += cost
                 out = abs(n1) > X_HALF or abs(n2) > X_HALF
-                if out and not exit_update:
+                keep = fly_out and f - f0 < n_rec
+                learning = ints[j, _LRN] == 1
+                if out and learning and not exit_update and not keep:
                     active[j] = False
                     continue
                 row2 = state_row(n1, n2, n3, p2, lq1, lc1)
                 prefetch(qt, row2)
                 prefetch(qt, row2 + 2)
                 lo2, hi2 = action_range(p2)
-                if not use_model and not out and k + 1 < steps:
+                if not use_model and (keep or not out) and k + 1 < steps:
                     i, s, ex, ey, ep = step_draws(key_u, key_n, ctr + SLOTS_PER_STEP, disturbed, s_mean, s_sd,
                                                   eta_mean, eta_sd, n_bank)
                     ints[j, _I] = i
@@ -357,7 +366,13 @@ def follower_episodes(qt, f0, f1, key_u, key_n, steps, leader, use_model, disp, 
                 xs[j, _X], xs[j, _Y], xs[j, _PSI], xs[j, _COST] = x2, y2, psi2, cost
                 ints[j, _P], ints[j, _ROW], ints[j, _LO], ints[j, _HI] = p2, row2, lo2, hi2
                 ints[j, _PROW], ints[j, _PA], ints[j, _PLO], ints[j, _PHI] = row, a, lo, hi
-                ints[j, _PEND] = _LEARN_LAST if out else _LEARN
+                if not learning:
+                    ints[j, _PEND] = _NONE
+                elif out:  # the step that leaves X²: learned (exit_update) or not, and the last learned
+                    ints[j, _PEND] = _LEARN_LAST if exit_update else _NONE
+                    ints[j, _LRN] = 0
+                else:
+                    ints[j, _PEND] = _LEARN
 
 
 @nb.njit(cache=True)

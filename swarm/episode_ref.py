@@ -171,6 +171,7 @@ class LearnRef:
     floor: float = 0.005
     trace_len: int = 5
     exit_update: bool = True
+    fly_out: bool = True                           # recorded followers fly on after leaving X²
     steps: int = 30
     cost: Cost = field(default_factory=Cost)
     start_lo: float = 0.0
@@ -181,7 +182,8 @@ class LearnRef:
         """The settings of a :class:`swarm.trainer.LearnerConfig`."""
         return cls(gamma=cfg.gamma, lam=cfg.lam, epsilon=cfg.epsilon, variable=cfg.alpha == "var",
                    alpha_static=cfg.alpha_static, rho=cfg.rho, power=cfg.power, floor=cfg.floor,
-                   trace_len=cfg.trace_len, exit_update=cfg.exit_update, steps=cfg.steps, cost=cost or Cost(),
+                   trace_len=cfg.trace_len, exit_update=cfg.exit_update, fly_out=cfg.fly_out, steps=cfg.steps,
+                   cost=cost or Cost(),
                    start_lo=cfg.start_bounds[0], start_hi=cfg.start_bounds[1])
 
     def alpha(self, delta: float) -> float:
@@ -221,14 +223,16 @@ def leader_episode_ref(key_u: int, key_n: int, steps: int, env: EnvRef) -> np.nd
 
 
 def follower_ticks_ref(q: np.ndarray, f: int, key_u: int, key_n: int, leader: np.ndarray, env: EnvRef,
-                      learn: LearnRef, out: dict):
+                      learn: LearnRef, out: dict, fly_on: bool = False):
     """Follower ``f``'s episode against ``leader`` as a generator, one tick per ``next``.
 
     Each tick makes the TD update of the previous step (Peng's Q(λ) on the flat table ``q``,
     in place), then the ε-greedy choice and the flight of this step, and yields before the
     table row of the new state is read: other followers of a group take their turn there.
     When the episode ends, ``out`` holds the stats (updates made, steps flown, summed cost)
-    and the samples (x, y, ψ, p, a, x', y', ψ', φ') of the steps flown.
+    and the samples (x, y, ψ, p, a, x', y', ψ', φ') of the steps flown. The follower stops
+    learning once it leaves X²; with ``fly_on`` it then flies on to the episode's end, else it
+    stops there.
     """
     key_u, key_n = int(key_u), int(key_n)
     steps = learn.steps
@@ -250,6 +254,7 @@ def follower_ticks_ref(q: np.ndarray, f: int, key_u: int, key_n: int, leader: np
     row = row_of(z1, z2, z3, p, int(leader[0, 3]), int(leader[0, 4]))
     acts = valid_actions(p)
     trace: list[int] = []
+    learning = True
     n_up = n_fly = 0
     total = 0.0
     samples: list[tuple] = []
@@ -282,19 +287,22 @@ def follower_ticks_ref(q: np.ndarray, f: int, key_u: int, key_n: int, leader: np
         cost = g_ref(n1, n2, n3, learn.cost.b1, learn.cost.b2, learn.cost.beta)   # (3.7)
         total += cost
         out["stats"] = (n_up, n_fly, total)
-        leaving = abs(n1) > X_HALF or abs(n2) > X_HALF                       # the perimeter rule
-        if leaving and not learn.exit_update:
+        leaving = learning and (abs(n1) > X_HALF or abs(n2) > X_HALF)       # the perimeter rule
+        if leaving and not learn.exit_update and not fly_on:
             break
         row2 = row_of(n1, n2, n3, p, int(leader[k + 1, 3]), int(leader[k + 1, 4]))
         acts2 = valid_actions(p)
         yield                                                                # end of tick k
-        min_next = min(float(q[row2 + b]) for b in acts2)
-        trace = peng_update_ref(q, row, a, acts, cost, min_next, trace, learn.gamma, learn.lam, learn.alpha,
-                                learn.trace_len)
-        n_up += 1
-        out["stats"] = (n_up, n_fly, total)
+        if learning and not (leaving and not learn.exit_update):
+            min_next = min(float(q[row2 + b]) for b in acts2)
+            trace = peng_update_ref(q, row, a, acts, cost, min_next, trace, learn.gamma, learn.lam, learn.alpha,
+                                    learn.trace_len)
+            n_up += 1
+            out["stats"] = (n_up, n_fly, total)
         if leaving:
-            break
+            if not fly_on:
+                break
+            learning = False                                                 # flies on, learning no more
         row, acts = row2, acts2
 
 
@@ -326,8 +334,8 @@ def follower_episodes_ref(q: np.ndarray, f0: int, f1: int, key_u: int, key_n: in
     for g0 in range(f0, f1, width):
         group = range(g0, min(g0 + width, f1))
         outs = [{} for _ in group]
-        ticks = [follower_ticks_ref(q, f, key_u, key_n, leader, env, learn, o) for f, o in zip(group, outs,
-                                                                                                strict=True)]
+        ticks = [follower_ticks_ref(q, f, key_u, key_n, leader, env, learn, o, learn.fly_out and f - f0 < n_rec)
+                 for f, o in zip(group, outs, strict=True)]
         while ticks:
             ticks = [t for t in ticks if next(t, StopIteration) is not StopIteration]
         for f, o in zip(group, outs, strict=True):

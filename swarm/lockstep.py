@@ -22,9 +22,9 @@ from .grid import X_HALF, wrap_angle
 from .peng import row_min, update
 from .state import absolute
 
-# columns of the per-follower integer state
-P, ACTIVE, HAS_PREV, PREV_ROW, PREV_A, PREV_LO, PREV_HI, N_TR = range(8)
-N_INT = 8
+# columns of the per-follower integer state (ACTIVE: flies; LEARNS: still learns this episode)
+P, ACTIVE, HAS_PREV, PREV_ROW, PREV_A, PREV_LO, PREV_HI, N_TR, LEARNS = range(9)
+N_INT = 9
 
 
 @nb.njit(cache=True)
@@ -35,6 +35,7 @@ def start(ids, key_u, steps, lx, ly, lpsi, start_lo, start_hi, xs, ints):
         xs[j, 0], xs[j, 1], xs[j, 2] = absolute(z1, z2, z3, lx, ly, lpsi)
         ints[j, P] = p
         ints[j, ACTIVE] = 1
+        ints[j, LEARNS] = 1
         ints[j, HAS_PREV] = 0
         ints[j, N_TR] = 0
 
@@ -42,12 +43,14 @@ def start(ids, key_u, steps, lx, ly, lpsi, start_lo, start_hi, xs, ints):
 @nb.njit(cache=True)
 def tick(qt, ids, key_u, key_n, k, steps, lx, ly, lpsi, lq, lc, xs, ints, traces, disp, t_end, end_roll, s0,
          inv_ds, eta0, g, s_mean, s_sd, eta_mean, eta_sd, n_bank, b1, b2, beta, gamma, lam, epsilon, mode,
-         alpha_static, rho, power, floor, exit_update, out_z, out_tr):
+         alpha_static, rho, power, floor, exit_update, fly_out, out_z, out_tr):
     """Advance every follower of the batch by one tick against the leader's broadcast.
 
     ``xs`` (n, 3) holds x, y, ψ; ``ints`` (n, 8) the columns named above; ``traces`` (n, L).
     Fills ``out_z`` (n, 5): z1, z2, z3, g(z), learned (1/0) and ``out_tr`` (n, 9): the
     transition (x, y, ψ, p, a, x', y', ψ', φ') flown this tick (NaN x when none).
+    A follower stops learning once it leaves X²; with ``fly_out`` it flies on to the episode's
+    end (its transitions still feed the planner's model), else it stops flying there.
     Returns the number of TD updates made.
     """
     n_up = 0
@@ -72,19 +75,19 @@ def tick(qt, ids, key_u, key_n, k, steps, lx, ly, lpsi, lq, lc, xs, ints, traces
         lo, hi = action_range(p)
         cost = cost_g(z1, z2, z3, b1, b2, beta)
         out_z[j, 0], out_z[j, 1], out_z[j, 2], out_z[j, 3] = z1, z2, z3, cost
-        if ints[j, HAS_PREV] == 1:
+        if ints[j, HAS_PREV] == 1 and ints[j, LEARNS] == 1:
             outside = abs(z1) > X_HALF or abs(z2) > X_HALF
-            if outside and not exit_update:
-                ints[j, ACTIVE] = 0
-                continue
-            ints[j, N_TR] = update(qt, ints[j, PREV_ROW], ints[j, PREV_A], ints[j, PREV_LO], ints[j, PREV_HI], cost,
-                                   row_min(qt, row, lo, hi), traces[j], ints[j, N_TR], gamma, lam, mode,
-                                   alpha_static, rho, power, floor)
-            n_up += 1
-            out_z[j, 4] = 1.0
-            if outside:
-                ints[j, ACTIVE] = 0
-                continue
+            if not outside or exit_update:
+                ints[j, N_TR] = update(qt, ints[j, PREV_ROW], ints[j, PREV_A], ints[j, PREV_LO], ints[j, PREV_HI],
+                                       cost, row_min(qt, row, lo, hi), traces[j], ints[j, N_TR], gamma, lam, mode,
+                                       alpha_static, rho, power, floor)
+                n_up += 1
+                out_z[j, 4] = 1.0
+            if outside:  # the perimeter rule: no more learning this episode
+                ints[j, LEARNS] = 0
+                if not fly_out:
+                    ints[j, ACTIVE] = 0
+                    continue
         if k >= steps:
             ints[j, HAS_PREV] = 0
             continue
@@ -154,7 +157,7 @@ class FollowerBatch:
         self._tail = (self.xs, self.ints, self.traces, t.disp, t.t_end, tr._end_roll, t.s0, t.inv_ds, t.eta0, m.g,
                       m.speed_mean, m.speed_sd, tr._eta_mean, m.eta_sd, tr.bank.trajectories, co.b1, co.b2, co.beta,
                       cfg.gamma, cfg.lam, cfg.epsilon, cfg.alpha_mode, cfg.alpha_static, cfg.rho, cfg.power,
-                      cfg.floor, cfg.exit_update, self.out_z, self.out_tr)
+                      cfg.floor, cfg.exit_update, cfg.fly_out, self.out_z, self.out_tr)
 
     def step(self, k: int, lx: float, ly: float, lpsi: float, lq: int, lc: int) -> int:
         """Tick k of the episode begun by :meth:`begin`, against the leader's (x, y, ψ, roll, command)."""

@@ -68,6 +68,11 @@ class LearnerConfig:
     seed: int = 0
     exit_update: bool = True
     """Make the update of the step that leaves X² before the follower stops learning."""
+    fly_out: bool = True
+    """On-line followers whose transitions feed the model (Dyna-Q's, and every follower node's)
+    fly all T_sim steps: on leaving X² they stop learning (the perimeter rule) but fly on, and
+    their transitions keep feeding the model, as Algorithm 2 updates M_in at every step. False:
+    they stop flying there, as until 2026-12-13 (docs/model.md, open point 4)."""
     start: str = "grid"
     """Followers' start distribution: ``grid`` (uniform over X²), ``annulus`` or ``disc:R``."""
     interleave: int = 16
@@ -239,7 +244,7 @@ class Trainer:
         follower_episodes(self.flat, f0, f1, ku, kn, c.steps, leader, *env[:-2], m.speed_mean, m.speed_sd,
                           self._eta_mean, m.eta_sd, self.bank.trajectories, im.sub, im.counts, im.kind, co.b1, co.b2,
                           co.beta, c.gamma, c.lam, c.epsilon, c.alpha_mode, c.alpha_static, c.rho, c.power,
-                          c.floor, c.trace_len, c.exit_update, *c.start_bounds, c.interleave, record, stats)
+                          c.floor, c.trace_len, c.exit_update, c.fly_out, *c.start_bounds, c.interleave, record, stats)
         return stats
 
     # --- one episode -------------------------------------------------------------

@@ -90,6 +90,11 @@ def train(model: Model, cfg: LearnerConfig, evaluator, q0: np.ndarray | None = N
     curve = tr.run(evaluate, stride=stride, on_episode=on_episode,
                    should_stop=(lambda: stop.stop) if stop is not None else None)
     interrupted = tr.episode < cfg.episodes
+    cut = sum(not r["planner_complete"] for r in reports) if cfg.algorithm == "dyna" else 0
+    if cut:
+        say(f"  {label:>14s} warning: the planner's budget ({cfg.planner_budget:g} s) cut {cut} of "
+            f"{len(reports)} passes short; how far each got depends on the machine's speed and load, so this "
+            "run will not repeat exactly, even with --threads 1")
     return TrainResult(q=tr.q, curve=curve, reports=reports, interrupted=interrupted,
                        seconds=time.perf_counter() - t0, episodes=tr.episode)
 

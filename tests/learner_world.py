@@ -75,7 +75,7 @@ def kernel_followers(qflat, f0, f1, ku, kn, leader, world: World, cfg: LearnerCo
                       world.end_roll, t.s0, t.inv_ds, t.eta0, m.g, m.speed_mean, m.speed_sd, eta_mean, m.eta_sd,
                       world.bank.trajectories, im.sub, im.counts, im.kind, co.b1, co.b2, co.beta, cfg.gamma,
                       cfg.lam, cfg.epsilon, cfg.alpha_mode, cfg.alpha_static, cfg.rho, cfg.power, cfg.floor,
-                      cfg.trace_len, cfg.exit_update, *cfg.start_bounds, width, record, stats)
+                      cfg.trace_len, cfg.exit_update, cfg.fly_out, *cfg.start_bounds, width, record, stats)
     return stats, record
 
 

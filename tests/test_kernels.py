@@ -47,7 +47,7 @@ def assert_same_run(qk, qr, q0, sk, sr, rk, rr):
     np.testing.assert_array_equal(np.flatnonzero(qr != q0), changed)
     np.testing.assert_allclose(qk[changed], qr[changed], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(sk, sr, rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(rk, rr, rtol=0, atol=1e-9)  # NaN where equal
+    np.testing.assert_allclose(rk, rr, rtol=1e-10, atol=1e-9)  # NaN where equal; 30 steps of FMA drift
 
 
 @pytest.mark.parametrize("name", ["M1", "M2"])
@@ -91,11 +91,42 @@ def test_follower_episodes_true_model_match_reference(worlds, q_random, name, ex
                                    width=width)
     assert_same_run(qk, qr, q_random, sk, sr, rk, rr)
     if f1 - f0 > 30:
-        assert (sk[:, 1] < T).any()  # some followers left X² (the perimeter rule was exercised)
+        rec, rest = sk[:n_rec], sk[n_rec:]
+        np.testing.assert_array_equal(rec[:, 1], T)  # the recorded followers fly every step (fly_out) ...
+        assert (rec[:, 0] < T - 1).any()  # ... though some stopped learning on leaving X²
+        assert (rest[:, 1] < T).any()  # the others that left stopped flying (the perimeter rule was exercised)
         if exit_update:
-            np.testing.assert_array_equal(sk[:, 0], sk[:, 1])
+            np.testing.assert_array_equal(rest[:, 0], rest[:, 1])
         else:
-            assert (sk[:, 0] < sk[:, 1]).any() and (sk[:, 0] >= sk[:, 1] - 1).all()
+            assert (rest[:, 0] < rest[:, 1]).any() and (rest[:, 0] >= rest[:, 1] - 1).all()
+
+
+@pytest.mark.parametrize("exit_update", [True, False])
+def test_recorded_followers_fly_on_after_leaving_without_learning(worlds, q_random, exit_update):
+    """fly_out: a recorded follower (its transitions feed the model) that leaves X² flies every step of
+    the episode, but learns exactly what it learns when it stops there: the tables are equal, and the
+    samples agree up to the step that left, after which only the fly-on run has samples."""
+    w = worlds["M1"]
+    ku, kn = keys_ref(3, ONLINE, 4)
+    leader = kernel_leader(w, *keys_ref(3, LEADER, 4))
+    runs = {}
+    for fly_out in (True, False):
+        cfg = LearnerConfig(epsilon=0.3, exit_update=exit_update, fly_out=fly_out)
+        q = q_random.copy()
+        stats, record = kernel_followers(q, 0, 40, ku, kn, leader, w, cfg, n_rec=40, width=8)
+        sr, rr = follower_episodes_ref(q_random.copy(), 0, 40, ku, kn, leader, w.env(), LearnRef.from_config(cfg),
+                                       n_rec=40, width=8)
+        np.testing.assert_array_equal(stats[:, 0], sr[:, 0])
+        np.testing.assert_allclose(record, rr, rtol=1e-10, atol=1e-9)
+        runs[fly_out] = (q, stats, record)
+    (q_on, s_on, r_on), (q_off, s_off, r_off) = runs[True], runs[False]
+    np.testing.assert_array_equal(q_on, q_off)
+    np.testing.assert_array_equal(s_on[:, 0], s_off[:, 0])
+    left = s_off[:, 1] < T
+    assert left.sum() >= 5 and (s_on[:, 1] == T).all() and not np.isnan(r_on[:, :, 0]).any()
+    flown = ~np.isnan(r_off[:, :, 0])
+    np.testing.assert_array_equal(r_on[flown], r_off[flown])
+    assert np.isnan(r_off[left, T - 1, 0]).all()
 
 
 @pytest.mark.parametrize("kind,width", [("mean", 1), ("samples", 1), ("mean", 5), ("samples", 16)])
@@ -156,11 +187,12 @@ def _v1_followers(qflat, f0, f1, ku, kn, leader, world: World, cfg: LearnerConfi
 
 @pytest.mark.parametrize("name,use_model", [("M1", False), ("M2", False), ("M1", True)])
 def test_width_one_reproduces_the_previous_kernel(worlds, q_random, name, use_model):
-    """With width 1 the new kernel makes the previous kernel's run bit for bit: same table, stats and samples
-    (the cube of (3.18) could differ from libm's pow by an ulp of α, which seldom reaches a float32 value)."""
+    """With width 1 (and fly_out off: the previous kernel stopped every follower on leaving X²) the new
+    kernel makes the previous kernel's run bit for bit: same table, stats and samples (the cube of
+    (3.18) could differ from libm's pow by an ulp of α, which seldom reaches a float32 value)."""
     w = worlds[name]
     im = random_model("samples", 24) if use_model else None
-    cfg = LearnerConfig(algorithm="dyna", epsilon=0.2)
+    cfg = LearnerConfig(algorithm="dyna", epsilon=0.2, fly_out=False)
     ku, kn = keys_ref(6, PLANNER if use_model else ONLINE, 3)
     leader = kernel_leader(w, *keys_ref(6, LEADER, 3))
     qa, qb = q_random.copy(), q_random.copy()

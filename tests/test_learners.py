@@ -115,6 +115,23 @@ def test_planner_budget_stops_between_chunks(worlds):
     assert rep.planner_complete is True and rep.planner_followers == 3000
 
 
+def test_train_warns_when_the_planner_budget_makes_a_run_unrepeatable(worlds, evaluator_m1):
+    """A pass the budget cut short depends on the machine's speed: swarm train says so, once, at the end
+    (and says nothing when every pass completed)."""
+    from swarm_cli.training import train
+
+    for budget, warned in ((1e-6, True), (60.0, False)):
+        cfg = LearnerConfig(algorithm="dyna", episodes=2, planner_agents=3000, planner_chunk=1000,
+                            planner_budget=budget)
+        said: list[str] = []
+        res = train(M1, cfg, evaluator_m1, progress=said.append, stride=2)
+        assert res.episodes == 2
+        warnings = [s for s in said if "will not repeat exactly" in s]
+        assert len(warnings) == (1 if warned else 0), said
+        if warned:
+            assert "cut 2 of 2 passes short" in warnings[0]
+
+
 def test_run_curve_and_stride(worlds):
     w = worlds["M1"]
     calls = []
