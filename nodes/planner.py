@@ -5,6 +5,13 @@
 wall-clock budget, as Algorithm 2 does but in its own process; ``--mode continuous`` plans
 chunk after chunk for as long as the run lasts.
 
+Transitions are folded into the models in the in-process trainer's order, whatever order Zenoh
+delivers them in: sorted by (episode, tick, follower id), the leader's by (episode, tick). In
+episode mode a pass after episode e first waits (at most :data:`STRAGGLERS` s) for the last
+step's transition of every UAV that sent any in episode e, then folds the samples of episodes up
+to e and plans. So a seeded swarm with --plan-barrier builds the models the trainer builds
+(the order of (3.22)'s running average matters from the third sample of a sub-model on).
+
 A planner restarted in the middle of a run (after a crash) attaches to the table and learns
 its internal models afresh from the transitions it receives from then on: the models are not
 checkpointed, the table is.
@@ -23,9 +30,52 @@ from swarm.trainer import EpisodeReport, LearnerConfig, Trainer
 from .common import Node, add_common, add_model_args
 from .follower import attach_table
 
+STRAGGLERS = 0.5
+"""Longest wait [s], before a pass after an episode, for that episode's last transitions (they
+may come after the leader's 'end': each follower acknowledges a tick before it sends its samples,
+and a lost one never comes)."""
 CONTINUOUS_STREAMS = 1 << 40
 """Random streams of the continuous passes: ``Trainer.episode`` = this + the pass's number, far
 above any episode, so that no pass draws what an episode's pass or another pass draws."""
+
+
+class Samples:
+    """Transitions received and not yet folded into the internal models, folded in the in-process
+    trainer's order whatever order they came in: followers' by (episode, tick, follower id), the
+    leader's by (episode, tick)."""
+
+    def __init__(self) -> None:
+        self.pending: dict[bool, list[tuple[tuple[int, int, int], list[float]]]] = {True: [], False: []}
+        self.last_tick: dict[tuple, int] = {}  # (episode, agent, node, follower) -> the latest tick received
+        self.folded = 0
+
+    def add(self, m: dict) -> None:
+        """One decoded ``transition`` message."""
+        leader = m["agent"] == "leader"
+        row = [m["x"], m["y"], m["psi"], m["roll"], m["action"], m["x2"], m["y2"], m["psi2"], m["end_roll"]]
+        self.pending[leader].append(((m["episode"], m["tick"], 0 if leader else m["follower"]), row))
+        uav = (m["episode"], m["agent"], m["node"], m["follower"])
+        self.last_tick[uav] = max(self.last_tick.get(uav, -1), m["tick"])
+
+    def complete(self, episode: int, steps: int) -> bool:
+        """Every UAV that sent a transition in ``episode`` has sent that of its last step (each
+        UAV's stream comes in order, so the rest of its episode has come too)."""
+        return all(tick >= steps - 1 for key, tick in self.last_tick.items() if key[0] == episode)
+
+    def fold(self, model_f, model_l, upto: int | None = None) -> int:
+        """Fold the samples of episodes up to ``upto`` (all, for None) into the follower and leader
+        models, in order; returns how many."""
+        n = 0
+        for leader, model in ((False, model_f), (True, model_l)):
+            now = sorted((p for p in self.pending[leader] if upto is None or p[0][0] <= upto), key=lambda p: p[0])
+            if now:
+                model.learn(np.array([row for _, row in now]))
+                n += len(now)
+                self.pending[leader] = [p for p in self.pending[leader] if not (upto is None or p[0][0] <= upto)]
+        if upto is not None:
+            self.last_tick = {k: t for k, t in self.last_tick.items() if k[0] > upto}
+        self.folded += n
+        return n
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -54,8 +104,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     node.subscribe(node.keys.clock, "clock")
     tr.warm_up_planner()  # compile (or load) the planner's kernels before its first pass is timed
     node.ready()
-    pending_f: list[list[float]] = []
-    pending_l: list[list[float]] = []
+    buf = Samples()
+    steps = {"n": args.steps}
     passes = followers = updates = samples = 0
     plan_seconds = 0.0
     planned: list[int] = []
@@ -63,24 +113,17 @@ def run_from_args(args: argparse.Namespace) -> int:
     want_plan = None
     last_end = -1  # the last on-line episode whose end has arrived
 
-    def fold() -> None:
+    def fold(upto: int | None = None) -> None:
         nonlocal samples
-        if pending_f:
-            tr.model_f.learn(np.array(pending_f))
-            samples += len(pending_f)
-            pending_f.clear()
-        if pending_l:
-            tr.model_l.learn(np.array(pending_l))
-            samples += len(pending_l)
-            pending_l.clear()
+        samples += buf.fold(tr.model_f, tr.model_l, upto)
 
     def take(item) -> None:
         nonlocal done, want_plan, last_end
         tag, m, _ = item
         if tag == "transition":
-            row = [m["x"], m["y"], m["psi"], m["roll"], m["action"], m["x2"], m["y2"], m["psi2"], m["end_roll"]]
-            (pending_l if m["agent"] == "leader" else pending_f).append(row)
+            buf.add(m)
         elif tag == "clock":
+            steps["n"] = m["steps"]
             if m["phase"] == "done":
                 done = True
             elif m["phase"] == "end":
@@ -92,7 +135,15 @@ def run_from_args(args: argparse.Namespace) -> int:
         while item is not None:
             take(item)
             item = node.get(0.0)
-        fold()
+        if args.mode == "episode" and want_plan is not None and not done:
+            t_end = time.perf_counter() + STRAGGLERS
+            while not buf.complete(want_plan, steps["n"]) and time.perf_counter() < t_end and not node.stop.is_set():
+                item = node.get(0.02)
+                if item is not None:
+                    take(item)
+            fold(want_plan)
+        elif args.mode == "continuous":
+            fold()
         if done:
             for item in node.drain():  # the run's last transitions, if they come after its 'done'
                 take(item)

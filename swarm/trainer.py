@@ -278,6 +278,8 @@ class Trainer:
         try:
             leader = self._fly_leader(PLANNER_LEADER, use_model=True)
             self._fly_followers(PLANNER, leader, 0, 1, True, self._no_record)
+            # and the model learning: a scratch model, fed NaN (skipped) rows
+            InternalModel.empty(self.cfg.model_kind, self.cfg.model_samples).learn(np.full((1, 9), np.nan))
         finally:
             self.flat = table
 

@@ -299,10 +299,26 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
     ev = summary["node_summaries"].get("evaluator") or {}
     summary["curve"] = merged_curve(watched["gammas"], ev.get("curve") or [])
     summary["leader"] = summary["node_summaries"].get("leader")
+    if warnings := run_warnings(cfg, summary["node_summaries"]):
+        summary["warnings"] = warnings
+    for w in warnings:
+        say(f"  warning: {w}")
     if summary["curve"]:
         summary["plots"] = {"learning_curve": curve_plot(summary["curve"], ev.get("baseline"), out, run, cfg, say)}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def run_warnings(cfg: UpConfig, node_summaries: dict[str, dict | None]) -> list[str]:
+    """What a finished run should be told about, from its nodes' summaries: a planner that made no
+    pass (without --plan-barrier it plans only the episodes whose end it hears, so one that came
+    up late in a short run may plan none, and the run learned as Q-flocking)."""
+    out = []
+    pl = node_summaries.get("planner")
+    if cfg.planner and pl is not None and not pl.get("passes"):
+        out.append("the planner made no planning pass: this run learned as Q-flocking (it came up too late, or "
+                   "heard no episode's end; --plan-barrier makes every episode wait for its pass)")
+    return out
 
 
 def merged_curve(live: dict[int, dict], final: list[dict]) -> list[dict]:

@@ -178,3 +178,52 @@ def test_model_step_matches_reference(kind):
 def test_model_step_unlearned_submodel_stands_still():
     im = InternalModel.empty("mean", 1)
     assert model_step(5.0, 6.0, 1.0, 1, 2, im.sub, im.counts, 0.3, 0) == (5.0, 6.0, 1.0, 2)
+
+
+def test_the_planner_node_folds_transitions_in_the_trainers_order_whatever_their_arrival(worlds):
+    """nodes.planner.Samples: the on-line transitions of two episodes, delivered shuffled (as Zenoh
+    may deliver five followers' streams), build exactly the models the in-process trainer builds;
+    folded in arrival order they would not (the order of (3.22) matters); an episode counts as
+    complete only once every UAV's last step has come."""
+    from nodes.planner import Samples
+    from swarm.params import M1
+    from swarm.trainer import LEADER, ONLINE, InternalModel, LearnerConfig, Trainer, leader_samples
+
+    fields = ("x", "y", "psi", "roll", "action", "x2", "y2", "psi2", "end_roll")
+
+    cfg = LearnerConfig(algorithm="dyna", followers=5, planner_agents=1000, episodes=2)
+    tr = Trainer(M1, cfg, bank=worlds["M1"].bank, table=worlds["M1"].table)
+    want_f, want_l = InternalModel.empty("mean", 1), InternalModel.empty("mean", 1)
+    msgs = []
+    for e in range(2):
+        tr.episode = e
+        lead = tr._fly_leader(LEADER, False)
+        record = np.zeros((5, cfg.steps, 9))
+        tr._fly_followers(ONLINE, lead, 0, 5, False, record)
+        want_f.learn(np.ascontiguousarray(record.transpose(1, 0, 2)))  # as Trainer.run_episode folds them
+        want_l.learn(leader_samples(lead))
+        for j in range(5):
+            for k in range(cfg.steps):
+                r = record[j, k]
+                msgs.append({"agent": "follower", "node": f"follower-{j}", "follower": j, "episode": e, "tick": k,
+                             **dict(zip(fields, r, strict=True))})
+        for k, r in enumerate(leader_samples(lead)):
+            msgs.append({"agent": "leader", "node": "leader", "follower": 0, "episode": e, "tick": k,
+                         **dict(zip(fields, r, strict=True))})
+    assert not np.isnan([m["x"] for m in msgs]).any()  # every UAV flew every step (fly_out)
+    order = np.random.default_rng(5).permutation(len(msgs))
+    buf, got_f, got_l = Samples(), InternalModel.empty("mean", 1), InternalModel.empty("mean", 1)
+    last = max(i for i in range(len(msgs)) if msgs[order[i]]["episode"] == 0 and msgs[order[i]]["tick"] == T - 1)
+    for n, i in enumerate(order):
+        if n == last:
+            assert not buf.complete(0, T)  # one UAV's last step of episode 0 is still to come
+        buf.add(msgs[i])
+    assert buf.complete(0, T) and buf.complete(1, T)
+    assert buf.fold(got_f, got_l, upto=0) == 6 * T
+    assert buf.fold(got_f, got_l, upto=1) == 6 * T and buf.fold(got_f, got_l) == 0
+    np.testing.assert_array_equal(got_f.sub, want_f.sub)
+    np.testing.assert_array_equal(got_f.counts, want_f.counts)
+    np.testing.assert_array_equal(got_l.sub, want_l.sub)
+    arrival = InternalModel.empty("mean", 1)  # what folding in arrival order would have built
+    arrival.learn(np.array([[msgs[i][f] for f in fields] for i in order if msgs[i]["agent"] == "follower"]))
+    assert not np.array_equal(arrival.sub, want_f.sub)

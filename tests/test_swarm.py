@@ -95,3 +95,15 @@ def test_shutdown_is_clean(swarm_run):
     assert procs_of(run) == []
     assert not Path(f"/dev/shm/flocking-{run}").exists()
     assert not [p for p in os.listdir("/dev/shm") if run in p]
+
+
+def test_swarm_up_warns_of_a_planner_that_made_no_pass():
+    """A Dyna run whose planner planned nothing learned as Q-flocking: the summary says so; a
+    planner that made passes, a run without one, and a planner that left no summary are not flagged."""
+    from swarm_cli.swarm_up import UpConfig, run_warnings
+
+    cfg = UpConfig()
+    assert "no planning pass" in run_warnings(cfg, {"planner": {"passes": 0, "model_samples": 378}})[0]
+    assert run_warnings(cfg, {"planner": {"passes": 4}}) == []
+    assert run_warnings(UpConfig(planner_agents=0, planner=False), {"planner": {"passes": 0}}) == []
+    assert run_warnings(cfg, {"planner": None}) == []
