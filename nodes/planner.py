@@ -33,7 +33,9 @@ from .follower import attach_table
 STRAGGLERS = 0.5
 """Longest wait [s], before a pass after an episode, for that episode's last transitions (they
 may come after the leader's 'end': each follower acknowledges a tick before it sends its samples,
-and a lost one never comes)."""
+and a lost one never comes). Faults that delay the planner's transition links in ticks hold the
+last ones until the next episode's first tick, so there every pass waits this long and those
+samples are folded with the next episode."""
 CONTINUOUS_STREAMS = 1 << 40
 """Random streams of the continuous passes: ``Trainer.episode`` = this + the pass's number, far
 above any episode, so that no pass draws what an episode's pass or another pass draws."""
@@ -72,7 +74,9 @@ class Samples:
                 model.learn(np.array([row for _, row in now]))
                 n += len(now)
                 self.pending[leader] = [p for p in self.pending[leader] if not (upto is None or p[0][0] <= upto)]
-        if upto is not None:
+        if upto is None:
+            self.last_tick.clear()  # everything received is folded (continuous mode, or the run's end)
+        else:
             self.last_tick = {k: t for k, t in self.last_tick.items() if k[0] > upto}
         self.folded += n
         return n

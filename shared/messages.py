@@ -171,9 +171,9 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "node": NODE, "episode": _int(), "tick": _int(), "followers": _int(), "learning": _int()}),
     "clock": _schema("clock", "The episode clock, driven by the leader", {
         "episode": _int(), "tick": _int(), "phase": {"type": "string", "enum": ["start", "end", "done"]},
-        "episodes": _int(), "steps": _int(1, None), "followers": _int()}),
+        "episodes": _int(), "steps": _int(1), "followers": _int()}),
     "gamma": _schema("gamma", "Γ_Ave and σ of the greedy policy at the start of an episode (4.1)", {
-        "node": NODE, "episode": _int(), "gamma_ave": _num(0, None), "sigma": _num(0, None), "n": _int(1, None)}),
+        "node": NODE, "episode": _int(), "gamma_ave": _num(0, None), "sigma": _num(0, None), "n": _int(1)}),
     "link_counts": _schema("link_counts", "The counters of the links a node receives on: faults injected and "
                            "what was observed (shared/faults.py)", {
         "node": NODE, "role": {"type": "string", "enum": ["leader", "follower", "planner", "evaluator"]},

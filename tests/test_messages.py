@@ -105,6 +105,12 @@ def test_numbers_past_float64_and_integers_past_int64_are_message_errors():
     with pytest.raises(MessageError, match="above"):
         decode(raw("leader_state", "episode", str(INT_MAX + 1)), "leader_state", RUN)
     assert decode(raw("leader_state", "time", str(INT_MAX + 1)), "leader_state", RUN)["time"] == INT_MAX + 1
+    for schema in SCHEMAS:  # every integer field has the int64 bound, whatever its minimum
+        for key, spec in SCHEMAS[schema]["properties"].items():
+            if spec["type"] == "integer" and "const" not in spec:
+                assert spec["maximum"] <= INT_MAX, (schema, key)
+    with pytest.raises(MessageError, match="above"):
+        decode(raw("clock", "steps", str(2 ** 70)), "clock", RUN)
     assert decode(raw("leader_state", "episode", str(INT_MAX)), "leader_state", RUN)["episode"] == INT_MAX
     status = {"schema": "status", "v": VERSION, "run": RUN, **VALID["status"]}
     body = json.dumps({**status, "counters": {"a": 0}}).replace('"a": 0', '"a": ' + "9" * 400).encode()

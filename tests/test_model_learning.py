@@ -221,6 +221,10 @@ def test_the_planner_node_folds_transitions_in_the_trainers_order_whatever_their
     assert buf.complete(0, T) and buf.complete(1, T)
     assert buf.fold(got_f, got_l, upto=0) == 6 * T
     assert buf.fold(got_f, got_l, upto=1) == 6 * T and buf.fold(got_f, got_l) == 0
+    assert not buf.last_tick and not buf.pending[True] and not buf.pending[False]  # nothing kept
+    buf.add(msgs[0])
+    scratch = InternalModel.empty("mean", 1)
+    assert buf.fold(scratch, scratch) == 1 and not buf.last_tick  # continuous mode too
     np.testing.assert_array_equal(got_f.sub, want_f.sub)
     np.testing.assert_array_equal(got_f.counts, want_f.counts)
     np.testing.assert_array_equal(got_l.sub, want_l.sub)
