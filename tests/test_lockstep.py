@@ -39,15 +39,18 @@ def test_ticks_equal_one_trainer_episode(model, start):
     assert (a.q != q0).sum() > 0
 
 
+@pytest.mark.parametrize("fly_out", [True, False])
 @pytest.mark.parametrize("exit_update", [True, False])
-def test_ticks_fly_on_after_leaving_as_the_trainers_recorded_followers_do(exit_update):
+def test_ticks_fly_on_after_leaving_as_the_trainers_recorded_followers_do(exit_update, fly_out):
     """A follower node's UAVs fly on after leaving X² without learning (fly_out), as the in-process
     trainer's recorded (Dyna on-line) followers do: the transitions they publish are the trainer's
-    samples, step for step, and the table is the same; learning (out_z, LEARNS) stops on leaving."""
+    samples, step for step, and the table is the same; learning (out_z, LEARNS) stops on leaving.
+    Without fly_out both stop flying there."""
     from swarm.lockstep import LEARNS
 
-    cfg = LearnerConfig(algorithm="q", followers=6, episodes=6, epsilon=0.3, exit_update=exit_update)
-    a, left = Trainer(M1, cfg), 0
+    cfg = LearnerConfig(algorithm="q", followers=6, episodes=6, epsilon=0.3, exit_update=exit_update,
+                        fly_out=fly_out)
+    a, left, short = Trainer(M1, cfg), 0, 0
     b = Trainer(M1, cfg, bank=a.bank, table=a.table)
     for e in range(6):
         a.episode = e
@@ -60,13 +63,16 @@ def test_ticks_fly_on_after_leaving_as_the_trainers_recorded_followers_do(exit_u
         for k in range(cfg.steps + 1):
             batch.step(k, lead[k, 0], lead[k, 1], lead[k, 2], int(lead[k, 3]), int(lead[k, 4]))
             learned += batch.out_z[:, 4]
-            if k < cfg.steps:
-                np.testing.assert_allclose(batch.out_tr, record[:, k], rtol=1e-12, atol=1e-9)
+            if k < cfg.steps:  # the same UAVs flew this step (x is NaN for the others), the same steps
+                flew = ~np.isnan(record[:, k, 0])
+                np.testing.assert_array_equal(~np.isnan(batch.out_tr[:, 0]), flew)
+                np.testing.assert_allclose(batch.out_tr[flew], record[flew, k], rtol=1e-12, atol=1e-9)
         np.testing.assert_array_equal(learned, stats[:, 0])
         np.testing.assert_array_equal(a.q, b.q)
-        assert (stats[:, 1] == cfg.steps).all()  # every UAV flew the whole episode
         left += int((batch.ints[:, LEARNS] == 0).sum())
+        short += int((stats[:, 1] < cfg.steps).sum())
     assert left >= 3  # some left X² (and stopped learning) in these episodes
+    assert short == 0 if fly_out else short == left  # with fly_out every UAV flew every step
 
 
 def test_batch_of_followers_learns_every_uav():
