@@ -136,13 +136,22 @@ def wrap_angle_ref(a: float) -> float:
     return a - 2 * math.pi if a >= math.pi else a
 
 
+def _nearest_up(d: np.ndarray, above: np.ndarray) -> int:
+    """The index of the smallest distance ``d``; of two equally near, the one ``above`` the value
+    (what the kernels' floor(x + 0.5) gives on an exact midpoint)."""
+    near = np.flatnonzero(d == d.min())
+    up = [int(i) for i in near if above[i]]
+    return up[0] if len(near) > 1 and up else int(near[0])
+
+
 def pos_index_ref(z: float) -> int:
-    return int(np.clip(np.argmin(np.abs(X_VALUES - z)), 0, N_X - 1))
+    return _nearest_up(np.abs(X_VALUES - z), X_VALUES > z)
 
 
 def psi_index_ref(z3: float) -> int:
-    d = np.abs(wrap_angle_vec(PSI_VALUES - z3))
-    return int(np.argmin(d))
+    # no tie rule: a midpoint between two headings (or rolls) is not a float64, and the kernel's
+    # division and this subtraction round it differently anyway
+    return int(np.argmin(np.abs(wrap_angle_vec(PSI_VALUES - z3))))
 
 
 def roll_index_ref(phi: float) -> int:

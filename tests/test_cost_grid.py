@@ -107,6 +107,14 @@ def test_pos_index_values(z, idx):
     assert pos_index_ref(z) == idx
 
 
+def test_exact_midpoints_go_to_the_upper_cell_in_kernel_and_reference():
+    """A position exactly halfway between two grid values (2.5 m is a float64) goes to the upper
+    one, in the kernel (floor(x + 0.5)) and in the plain reference alike (the reference's argmin
+    used to take the lower)."""
+    for z, idx in ((2.5, 31), (-2.5, 30), (147.5, 60), (-147.5, 1), (-72.5, 16)):
+        assert pos_index(z) == pos_index_ref(z) == idx, z
+
+
 def test_pos_index_kernel_matches_reference():
     rng = np.random.default_rng(3)
     for z in rng.uniform(-170, 170, 2000):
