@@ -248,6 +248,7 @@ def follower_episodes(qt, f0, f1, key_u, key_n, steps, leader, use_model, disp, 
                 for m in range(sub.shape[3]):
                     roll_of[p, a, j, m] = roll_index(sub[p, a, j, m, 3])
     n_keep = sub.shape[3]
+    fly_any = fly_out and n_rec > 0  # loop-invariant: without recorded followers nobody flies on
     lq0 = int(leader[0, 3])
     lc0 = int(leader[0, 4])
     for grp in nb.prange(n_groups):
@@ -300,7 +301,7 @@ def follower_episodes(qt, f0, f1, key_u, key_n, steps, leader, use_model, disp, 
                                            lam, mode, alpha_static, rho, power, floor)
                     stats[f - f0, 0] += 1.0
                     if pend == _LEARN_LAST:
-                        if not (fly_out and f - f0 < n_rec):
+                        if not (fly_any and f - f0 < n_rec):
                             active[j] = False
                             continue
                         ints[j, _PEND] = _NONE  # flies on, learning no more
@@ -348,8 +349,8 @@ def follower_episodes(qt, f0, f1, key_u, key_n, steps, leader, use_model, disp, 
                 cost = cost_g(n1, n2, n3, b1, b2, beta)
                 stats[f - f0, 2] += cost
                 out = abs(n1) > X_HALF or abs(n2) > X_HALF
-                keep = fly_out and f - f0 < n_rec
-                learning = ints[j, _LRN] == 1
+                keep = fly_any and f - f0 < n_rec
+                learning = (not fly_any) or ints[j, _LRN] == 1  # only a kept follower flies unlearning
                 if out and learning and not exit_update and not keep:
                     active[j] = False
                     continue
