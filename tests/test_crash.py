@@ -450,10 +450,10 @@ def _messages(path: Path, topic: str) -> list[tuple[int, dict]]:
 
 
 # --- swarm up in the background: restarts, its leader dying, an evaluator back too late, signals ---
-SMALL = ("--followers", "2", "--planner-agents", "0", "--no-recorder")
+SMALL_SWARM = ("--followers", "2", "--planner-agents", "0", "--no-recorder")
 
 
-def _up(run: str, tmp: Path, *extra: str, base: tuple[str, ...] = SMALL) -> tuple[subprocess.Popen, list[str]]:
+def _up(run: str, tmp: Path, *extra: str, base: tuple[str, ...] = SMALL_SWARM) -> tuple[subprocess.Popen, list[str]]:
     """``swarm up`` in the background (two followers, no planner, no recorder unless ``base``
     says otherwise); its standard error is collected line by line."""
     cmd = [sys.executable, "-m", "swarm_cli.main", "up", *base, "--run", run, "--out", str(tmp), "--json", *extra]
