@@ -28,6 +28,8 @@ from shared.session import open_session, spec_from
 PUB_QOS = {"congestion_control": zenoh.CongestionControl.BLOCK}
 """Publishers block rather than drop when a subscriber falls behind: the emulated links are
 lossless unless faults are injected on purpose (Zenoh's default drops under congestion)."""
+FLUSH_TIMEOUT = 10.0
+"""Longest wait [s] of a closing node for the recorders to have received all it sent."""
 LINKS_PERIOD = 1.0
 """Seconds between two publications of a node's link counters (and one more at the end)."""
 LEADER_GRACE = float(os.environ.get("FLOCK_LEADER_GRACE", "3.0"))
@@ -299,6 +301,19 @@ class Node:
                 last = time.monotonic()
                 yield item
 
+    def flush_recorders(self, timeout: float = FLUSH_TIMEOUT) -> int:
+        """Wait until every recorder of the run has received all this node has sent: ask each
+        recorder's queryable (:meth:`shared.keys.Keys.flush`), whose answer comes only once the
+        query, sent behind everything else on the same link, has arrived. Closing the session
+        before that can drop what is still queued: a follower of many UAVs has thousands of
+        messages in flight to a recorder that keeps up more slowly than the leader. Returns the
+        recorders that answered (none when there is no recorder: Zenoh then answers at once)."""
+        try:
+            return sum(1 for _ in self.session.get(self.keys.flushes, timeout=timeout))
+        except Exception as exc:  # never lose the summary over a flush
+            print(f"[{self.name}] waiting for the recorders failed: {exc!r}", file=sys.stderr)
+            return 0
+
     def close(self, summary: dict[str, Any] | None = None) -> None:
         for s in self._subs:
             s.undeclare()
@@ -309,6 +324,7 @@ class Node:
         except Exception as exc:  # never lose the summary over the counters
             print(f"[{self.name}] publishing the link counters failed: {exc!r}", file=sys.stderr)
         self.status("stopped")
+        self.flush_recorders()
         if self.token is not None:
             self.token.undeclare()
         if summary is not None:  # before the session closes: a close that hangs must not take the summary

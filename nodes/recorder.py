@@ -154,6 +154,10 @@ class Recorder:
         """Liveliness tokens of the run present now (as written)."""
         self.last_leave: float | None = None
         """time.monotonic() when a token last disappeared."""
+        self.ever_alive: set[str] = set()
+        """Every liveliness token of the run seen so far."""
+        self.stopped: set[str] = set()
+        """Nodes whose final status (``stopped``) was written: all they sent before it was, too."""
         self._queue: queue.Queue = queue.Queue(maxsize=QUEUE_MAX)
         self._lock = threading.Lock()
         self._schemas: dict[str, int] = {}
@@ -351,6 +355,7 @@ class Recorder:
             with self._lock:
                 if payload == "put":
                     self.alive.add(key)
+                    self.ever_alive.add(key)
                 else:
                     self.alive.discard(key)
                     self.last_leave = time.monotonic()
@@ -375,6 +380,9 @@ class Recorder:
         self.written += 1
         if schema == "clock" and msg.get("phase") == "done" and self.done_at is None:
             self.done_at = time.monotonic()
+        elif schema == "status" and msg["state"] == "stopped":
+            with self._lock:
+                self.stopped.add(msg["node"])
 
     # --- reporting ----------------------------------------------------------------------
     def done_for(self, seconds: float) -> bool:
@@ -382,12 +390,19 @@ class Recorder:
         return self.done_at is not None and time.monotonic() - self.done_at >= seconds
 
     def others_left(self, own: str | None = None, quiet: float = 0.3) -> bool:
-        """True when no token but ``own`` is alive, and none has left in the last ``quiet``
-        seconds (what a node publishes as it leaves may arrive just after its token goes)."""
+        """True when no token but ``own`` is alive, every node whose token was seen has had its
+        final ``stopped`` status written, and no token has left in the last ``quiet`` seconds.
+
+        A token's disappearance is not enough: Zenoh sends declarations ahead of data, so a node
+        whose link to the recorder is backed up (a follower of 100 UAVs sends 200 messages a tick)
+        is gone long before its last messages arrive. Its ``stopped`` status comes after all of
+        them on the same link, in order. A node that died without one is waited for no longer
+        than the caller's bound (``wait_nodes`` in :func:`run`)."""
         with self._lock:
             others = self.alive - {own}
+            unfinished = {k for k in self.ever_alive - {own} if k.rsplit("/", 1)[-1] not in self.stopped}
             last = self.last_leave
-        return not others and (last is None or time.monotonic() - last >= quiet)
+        return not others and not unfinished and (last is None or time.monotonic() - last >= quiet)
 
     def counters(self) -> dict[str, float]:
         """Numeric counters for the status message."""
@@ -438,6 +453,8 @@ def run(run_id: str, out: str | Path, session: Any, *, node: str = "recorder", d
         _status(status_pub, run_id, node, "starting", rec)
         rec.start()
         token = session.liveliness().declare_token(keys.alive("recorder", node))
+        # a node about to close asks here (nodes.common.Node.close): the query comes behind all it sent
+        flush_q = session.declare_queryable(keys.flush(node), lambda q: q.reply(q.key_expr, b""))
         t0 = time.monotonic()
         next_status = t0
         while not stop.is_set():
@@ -451,6 +468,7 @@ def run(run_id: str, out: str | Path, session: Any, *, node: str = "recorder", d
                                          or rec.done_for(linger + wait_nodes)):
                 break
             stop.wait(0.05)
+        flush_q.undeclare()
         _status(status_pub, run_id, node, "stopping", rec)
     finally:
         summary = rec.stop()

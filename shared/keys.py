@@ -13,6 +13,7 @@ one network never mix; a subscriber to ``flock/<run>/**`` sees the whole run.
 | ``flock/<run>/status/<node>`` | status | every node |
 | ``flock/<run>/links/<node>`` | link_counts | every node: its receiving links' counters, every second and at the end |
 | ``flock/<run>/alive/<role>/<node>`` | (liveliness token) | every node |
+| ``flock/<run>/flush/<node>`` | (queryable) | each recorder: answers when all a node sent before has come |
 """
 
 from __future__ import annotations
@@ -97,6 +98,15 @@ class Keys:
 
     def alive_role(self, role: str) -> str:
         return f"{self.base}/alive/{role}/*"
+
+    def flush(self, node: str) -> str:
+        """A recorder's queryable: it answers a query once the query has arrived, so a node that
+        asks before it closes knows that everything it sent before, on the same link, has too."""
+        return f"{self.base}/flush/{check_node(node)}"
+
+    @property
+    def flushes(self) -> str:
+        return f"{self.base}/flush/*"
 
 
 def schema_of(key: str) -> str:

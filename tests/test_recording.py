@@ -545,3 +545,33 @@ def test_short_and_foreign_files(tmp_path):
     assert rec.topics["/numbers"].undecodable == 1 and rec.topics["/numbers"].messages == []
     res = analyze(rec)
     assert "missing_ticks" not in res["gaps"]["/pose"] and res["topics"]["/pose"]["count"] == 1
+
+
+def test_the_recorder_waits_for_each_nodes_final_status_not_just_its_token(tmp_path):
+    """A node's token goes ahead of its data (Zenoh sends declarations first), so a node whose link
+    is backed up has left long before its last messages arrive: the recorder counts the others as
+    gone only once every node it saw has had its 'stopped' status written (the last thing a node
+    sends, after everything else on the same link)."""
+    rec = recmod.Recorder(RUN, tmp_path / "final.mcap", None, flush_interval=None)
+    rec.start()
+    own, token = K.alive("recorder", "recorder"), K.alive("follower", "f1")
+
+    def status(state: str) -> bytes:
+        return encode("status", RUN, node="f1", role="follower", pid=1, state=state, counters={}, time=1.0)
+
+    def settle(n: int) -> None:
+        t_end = time.time() + 10
+        while rec.written + rec.liveliness < n and time.time() < t_end:
+            time.sleep(0.01)
+
+    rec.feed_liveliness(own, "put")
+    rec.feed_liveliness(token, "put")
+    rec.feed(K.status("f1"), status("running"))
+    rec.feed_liveliness(token, "delete")  # the token is gone, its last messages are not here yet
+    settle(4)
+    assert not rec.others_left(own, quiet=0.0)
+    rec.feed(K.ack("f1"), encode("ack", RUN, node="f1", episode=0, tick=3, followers=1, learning=1))
+    rec.feed(K.status("f1"), status("stopped"))
+    settle(6)
+    assert rec.others_left(own, quiet=0.0)
+    rec.stop()
