@@ -51,6 +51,15 @@ def attach_table(name: str, run: str, timeout: float, writer: bool = True):
             time.sleep(0.1)
 
 
+def newer(m: dict, episode: int, tick: int, newest: dict) -> bool:
+    """Whether a leader broadcast ``m``, delivered by the link at ``tick`` of ``episode``, is newer
+    than the one the follower holds. A broadcast of a later tick than the current one cannot be of
+    this flight: it is a late copy from an earlier flight of the same episode (a leader restarted
+    with --resume flies its interrupted episode again), and believing it would make the follower
+    act on where the old leader was going to be (and its staleness negative)."""
+    return m["episode"] == episode and newest["tick"] < m["tick"] <= tick
+
+
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
@@ -99,7 +108,7 @@ def run_from_args(args: argparse.Namespace) -> int:
                     now = float(node.links.tick) if link.faults.unit == "ticks" else time.time() * 1000.0
                     for m in link.pass_on(msg, now):
                         node.links.took(node.keys.leader_state, m)
-                        if m["episode"] == e and m["tick"] > st["newest"]["tick"]:
+                        if newer(m, e, k, st["newest"]):
                             st["newest"] = m
             newest = st["newest"]
             est, stale = believe(newest, k, args.staleness, rows, model.g, model.speed_mean)

@@ -432,3 +432,18 @@ def test_the_followers_broadcast_link_runs_across_episodes_and_sees_what_it_take
     assert dup["duplicated"] > 0 and dup["reordered"] > 0 and dup["pending"] <= 3, dup
     assert dup["seen_duplicates"] > 0 and dup["seen_out_of_order"] > 0, dup
     assert s["node_summaries"]["follower-0"]["mean_staleness"] > 2.5  # three ticks late but for each tick 0
+
+
+def test_a_follower_never_believes_a_broadcast_from_a_later_tick_of_an_earlier_flight():
+    """A leader restarted with --resume flies its interrupted episode again; a delayed copy of the
+    old flight's tick 12 that comes out at tick 5 of the new flight is not newer (the soak run
+    showed followers acting on it, with a staleness of -2, until a follower_state failed to
+    encode and stopped them), while an in-order later broadcast of this flight is."""
+    from nodes.follower import newer
+
+    held = {"episode": 7, "tick": 3}
+    assert newer({"episode": 7, "tick": 5}, 7, 5, held)
+    assert newer({"episode": 7, "tick": 4}, 7, 5, held)
+    assert not newer({"episode": 7, "tick": 12}, 7, 5, held)  # from the old flight
+    assert not newer({"episode": 7, "tick": 3}, 7, 5, held) and not newer({"episode": 7, "tick": 2}, 7, 5, held)
+    assert not newer({"episode": 6, "tick": 5}, 7, 5, held)  # another episode
