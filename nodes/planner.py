@@ -110,7 +110,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     node.ready()
     buf = Samples()
     steps = {"n": args.steps}
-    passes = followers = updates = samples = 0
+    passes = followers = updates = 0
     plan_seconds = 0.0
     planned: list[int] = []
     done = False
@@ -118,8 +118,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     last_end = -1  # the last on-line episode whose end has arrived
 
     def fold(upto: int | None = None) -> None:
-        nonlocal samples
-        samples += buf.fold(tr.model_f, tr.model_l, upto)
+        buf.fold(tr.model_f, tr.model_l, upto)
 
     def take(item) -> None:
         nonlocal done, want_plan, last_end
@@ -176,7 +175,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         want_plan = None
         # item assignment: Counter.update would add to the previous values, not replace them
         report = {"passes": passes, "planner_followers": followers, "planner_updates": updates,
-                  "planner_seconds": plan_seconds, "model_samples": samples,
+                  "planner_seconds": plan_seconds, "model_samples": buf.folded,
                   "last_pass_followers": rep.planner_followers,
                   "last_pass_complete": float(rep.planner_complete), "planned_episode": planned_episode}
         for key, val in report.items():
@@ -185,6 +184,6 @@ def run_from_args(args: argparse.Namespace) -> int:
     table.close()
     rate = updates / plan_seconds if plan_seconds else 0.0
     node.close({"node": node.name, "role": "planner", "passes": passes, "planner_followers": followers,
-                "planner_updates": updates, "planner_seconds": plan_seconds, "model_samples": samples,
+                "planner_updates": updates, "planner_seconds": plan_seconds, "model_samples": buf.folded,
                 "updates_per_s": rate, "planned_episodes": planned})
     return 0
