@@ -168,7 +168,7 @@ class Node:
     # --- receiving --------------------------------------------------------------------
     def _decode(self, sample, schema: str) -> dict | None:
         try:
-            return decode(sample.payload.to_bytes(), schema, self.run)
+            return decode(sample.payload.to_bytes(), schema, self.run, key=str(sample.key_expr))
         except MessageError as exc:
             self.rejected[schema] += 1
             if not self._first_reject_logged:

@@ -2,10 +2,11 @@
 
 It subscribes to ``flock/<run>/**`` and writes each received sample to an MCAP file, one
 channel per key expression (topic = key), message encoding ``json``, each channel carrying
-the JSON Schema of its message (``shared.messages.SCHEMAS[schema_of(key)]``, encoding
+the JSON Schema of its message (``shared.schemas.SCHEMAS[schema_of(key)]``, encoding
 ``jsonschema``, each schema registered once). JSON payloads are written byte for byte as
-received, and binary ones (the tick's messages, ``shared.messages``) as the compact JSON of the
-object they decode to, but only after :func:`shared.messages.decode` has accepted them; so every
+received, and binary ones (the tick's messages, ``shared.binary``) as the compact JSON of the
+object they decode to, but only after :func:`shared.messages.decode` has accepted them (and the
+node of its key, :func:`shared.keys.sender_of`); so every
 message in the file is JSON of its channel's schema. Rejected samples are counted
 per reason (the first of each reason is logged to stderr) and not written. Liveliness changes
 under ``flock/<run>/alive/**`` go to the topic ``flock/<run>/_liveliness`` (schema
@@ -63,8 +64,8 @@ BINARY_PREFIX = bytes((BINARY_MARK,))
 
 def reject_reason(exc: MessageError) -> str:
     """A short category of a :class:`MessageError`: ``json``, ``binary`` (a malformed binary
-    message), ``nonfinite``, ``schema``, ``version``, ``run``, ``range``, ``size``, ``empty`` or
-    ``invalid`` (types, fields)."""
+    message), ``nonfinite``, ``schema``, ``version``, ``run``, ``range``, ``size``, ``empty``,
+    ``sender`` (a message on another node's key) or ``invalid`` (types, fields)."""
     text = str(exc)
     if "exceeds" in text and "bytes" in text:
         return "size"
@@ -84,6 +85,8 @@ def reject_reason(exc: MessageError) -> str:
         return "run"
     if " below " in text or " above " in text:
         return "range"
+    if " on the key of node " in text:
+        return "sender"
     return "invalid"
 
 
@@ -369,7 +372,7 @@ class Recorder:
             self._reject("key", key, "the key carries no message schema")
             return
         try:
-            msg = decode(payload, schema, self.run)
+            msg = decode(payload, schema, self.run, key=key)
         except MessageError as exc:
             self._reject(reject_reason(exc), key, str(exc))
             return

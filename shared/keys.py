@@ -18,9 +18,10 @@ one network never mix; a subscriber to ``flock/<run>/**`` sees the whole run.
 
 from __future__ import annotations
 
+import functools
 import re
 
-from .messages import NODE_PATTERN, RUN_PATTERN
+from .schemas import NODE_PATTERN, RUN_PATTERN
 
 ROOT = "flock"
 DATA_KEYS = ("leader/state", "leader/transition", "clock", "follower/*/state", "follower/*/transition",
@@ -128,6 +129,16 @@ def schema_of(key: str) -> str:
     if len(rest) == 2 and rest[0] == "links":
         return "link_counts"
     raise ValueError(f"key {key!r} carries no message schema")
+
+
+@functools.lru_cache(maxsize=4096)
+def sender_of(key: str) -> str | None:
+    """The node a data key names (``follower/<node>/...``, ``status/<node>``, ``links/<node>``),
+    whose messages must carry that name in their ``node`` field; None for a key that names none
+    (the leader's and the evaluator's keys, the clock). Raises ValueError as :func:`schema_of`."""
+    schema_of(key)
+    rest = key.split("/")[2:]
+    return rest[1] if rest[0] in ("follower", "status", "links") else None
 
 
 def node_of(key: str) -> str:

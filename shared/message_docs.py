@@ -1,6 +1,6 @@
 """The field tables of every message schema, as docs/emulator.md holds them: what a client in
 another language reads to decode the JSON of every topic. Generated from
-:data:`shared.messages.SCHEMAS` (their ``description`` of each field); ``python -m
+:data:`shared.schemas.SCHEMAS` (their ``description`` of each field); ``python -m
 shared.message_docs`` prints them, and tests/test_messages.py checks that the documentation
 holds exactly this."""
 
@@ -10,7 +10,8 @@ import json
 import math
 from typing import Any
 
-from .messages import BINARY_LAYOUTS, INT_MAX, LINK_ROW, SCHEMAS
+from .binary import BINARY_LAYOUTS
+from .schemas import INT_MAX, LINK_ROW, SCHEMAS
 
 
 def _bound(v: float) -> str:

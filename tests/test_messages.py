@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from shared.keys import Keys, node_of, schema_of
+from shared.keys import Keys, node_of, schema_of, sender_of
 from shared.messages import (
     BINARY_CODES,
     BINARY_LAYOUTS,
@@ -92,7 +92,7 @@ def test_numbers_past_float64_and_integers_past_int64_are_message_errors():
     """A JSON literal of hundreds of digits (math.isfinite raises OverflowError on it) or
     thousands (past Python's digit limit, a ValueError), or an integer beyond int64, is dropped
     and counted like any invalid message, in a number field, an integer field or a counter."""
-    from shared.messages import INT_MAX
+    from shared.schemas import INT_MAX
 
     def raw(schema: str, key: str, literal: str) -> bytes:
         good = {"schema": schema, "v": VERSION, "run": RUN, **VALID[schema], key: 0}
@@ -125,12 +125,12 @@ def test_the_channel_schemas_pin_the_schema_name_and_version():
     version or another schema's name, as decode() does."""
     for name, doc in SCHEMAS.items():
         assert doc["properties"]["schema"]["const"] == name and doc["properties"]["v"]["const"] == VERSION
-    from shared.messages import _check
+    from shared.schemas import check_plain
 
     good = {"schema": "gamma", "v": VERSION, "run": RUN, **VALID["gamma"]}
     for bad in ({**good, "v": 2}, {**good, "schema": "clock"}):
         with pytest.raises(MessageError, match="is not"):
-            _check(bad, SCHEMAS["gamma"], "gamma")
+            check_plain(bad, SCHEMAS["gamma"], "gamma")
 
 
 def test_encode_refuses_invalid_fields():
@@ -195,6 +195,34 @@ def test_keys_name_their_schema_and_node():
         schema_of("other/run/x")
 
 
+def test_a_message_on_the_key_of_another_node_is_refused():
+    """The leader books an ack by its `node` field: on the key of f1 it must say f1."""
+    k = Keys(RUN)
+    assert [sender_of(key) for key in (k.ack("f1"), k.follower_state("f1"), k.follower_transition("f1"),
+                                       k.status("p"), k.links("p"))] == ["f1", "f1", "f1", "p", "p"]
+    assert [sender_of(key) for key in (k.leader_state, k.leader_transition, k.clock, k.gamma)] == [None] * 4
+    with pytest.raises(ValueError):
+        sender_of(f"{k.base}/alive/follower/f1")
+    for wire in ("binary", "json"):
+        for schema in ("ack", "follower_state", "transition"):
+            data = encode_wire(wire, schema, RUN, **{**VALID[schema], "node": "f2"})
+            key = {"ack": k.ack, "follower_state": k.follower_state, "transition": k.follower_transition}[schema]
+            assert decode(data, schema, RUN, key=key("f2"))["node"] == "f2"
+            assert decode(data, schema, RUN)["node"] == "f2"  # no key given: no check
+            with pytest.raises(MessageError, match="transition of node 'f2' on the key of node 'f1'"
+                               if schema == "transition" else "on the key of node 'f1'"):
+                decode(data, schema, RUN, key=key("f1"))
+    status = encode("status", RUN, **VALID["status"])
+    assert decode(status, "status", RUN, key=k.status(VALID["status"]["node"]))
+    with pytest.raises(MessageError, match="on the key of node"):
+        decode(status, "status", RUN, key=k.status("someone-else"))
+    # the leader's transition names the leader node, whatever its name: its key names no node
+    lead = encode("transition", RUN, **{**VALID["transition"], "node": "leader-2", "agent": "leader"})
+    assert decode(lead, "transition", RUN, key=k.leader_transition)["node"] == "leader-2"
+    with pytest.raises(MessageError, match="carries no message"):
+        decode(lead, "transition", RUN, key=f"{k.base}/bogus")
+
+
 def _verdict(fn):
     try:
         fn()
@@ -206,9 +234,9 @@ def _verdict(fn):
 @settings(max_examples=400, deadline=None)
 @given(st.sampled_from(sorted(VALID)), st.data())
 def test_the_compiled_validator_agrees_with_the_plain_reference(schema, data):
-    """shared.messages compiles each schema into closures for speed; the recursive _check is its
+    """shared.schemas compiles each schema into closures for speed; the recursive check_plain is its
     plain reference. On valid and mutated messages both accept the same and say the same words."""
-    from shared.messages import _check
+    from shared.schemas import check_plain
 
     msg = {"schema": schema, "v": VERSION, "run": RUN, **VALID[schema]}
     for _ in range(data.draw(st.integers(0, 2))):
@@ -216,18 +244,19 @@ def test_the_compiled_validator_agrees_with_the_plain_reference(schema, data):
         msg[key] = data.draw(json_values)
     if msg.get("schema") != schema or msg.get("v") != VERSION or msg.get("run") != RUN:
         return  # rejected before the schema is looked at, by both
-    from shared.messages import validate
+    from shared.schemas import validate
 
-    assert _verdict(lambda: validate(msg, schema, RUN)) == _verdict(lambda: _check(msg, SCHEMAS[schema], schema))
+    assert _verdict(lambda: validate(msg, schema, RUN)) == _verdict(lambda: check_plain(msg, SCHEMAS[schema], schema))
 
 
 def test_the_compiled_validator_rejects_what_the_reference_rejects():
-    from shared.messages import _check, validate
+    from shared.schemas import check_plain, validate
 
     good = {"schema": "leader_state", "v": VERSION, "run": RUN, **VALID["leader_state"]}
     for bad in ({**good, "roll": 7}, {**good, "x": "1"}, {**good, "tick": True}, {**good, "more": 1}):
         ours = _verdict(lambda b=bad: validate(b, "leader_state", RUN))
-        assert ours is not None and ours == _verdict(lambda b=bad: _check(b, SCHEMAS["leader_state"], "leader_state"))
+        plain = _verdict(lambda b=bad: check_plain(b, SCHEMAS["leader_state"], "leader_state"))
+        assert ours is not None and ours == plain
 
 
 # --- the binary encoding of the tick's messages ------------------------------------------
@@ -432,11 +461,12 @@ def _outcome(fn):
 
 def _general_decode(data: bytes, schema: str, run: str | None):
     """decode() without the fast path: JSON as decode() takes it, binary unpacked then validated."""
-    from shared.messages import _unpack, validate
+    from shared.binary import unpack_general
+    from shared.schemas import validate
 
     if data[:1] != b"\xb1":
         return decode(data, schema, run)
-    return validate(_unpack(data, schema, run), schema, run)
+    return validate(unpack_general(data, schema, run), schema, run)
 
 
 field_values = (st.integers(-3, 6) | st.integers(2 ** 32 - 2, 2 ** 32 + 1) | st.floats() | st.booleans()
@@ -460,14 +490,14 @@ def test_fast_binary_decoding_is_taken_and_rejects_each_bad_field(schema):
     general path, which raises) a value just outside each field's bounds."""
     import struct
 
-    from shared.messages import _FAST, _fast_unpack
+    from shared.binary import FAST, fast_unpack
 
     good = pack(schema, RUN, **VALID[schema])
-    assert _fast_unpack(good, schema, RUN) == decode(good, schema, RUN) == _general_decode(good, schema, RUN)
+    assert fast_unpack(good, schema, RUN) == decode(good, schema, RUN) == _general_decode(good, schema, RUN)
     code, has_node, fmt, names = DOC_LAYOUT[schema]
     head = 4 + len(RUN) + (1 + len(VALID[schema]["node"]) if has_node else 0)
     values = list(struct.unpack(fmt, good[head:]))
-    for i, (name, kind, lo, hi) in enumerate(_FAST[schema]):
+    for i, (name, kind, lo, hi) in enumerate(FAST[schema]):
         outside = [math.nan, math.inf, -math.inf] if kind == "f" else []
         if kind == "f" and lo > -1e300:
             outside.append(lo - abs(lo) * 1e-9 - 1e-9)
@@ -477,7 +507,7 @@ def test_fast_binary_decoding_is_taken_and_rejects_each_bad_field(schema):
             outside.append(hi + 1)
         for v in outside:
             bad = good[:head] + struct.pack(fmt, *(values[:i] + [v] + values[i + 1:]))
-            assert _fast_unpack(bad, schema, RUN) is None, (name, v)
+            assert fast_unpack(bad, schema, RUN) is None, (name, v)
             with pytest.raises(MessageError):
                 decode(bad, schema, RUN)
 
@@ -487,7 +517,7 @@ def test_fast_binary_decoding_is_taken_and_rejects_each_bad_field(schema):
 def test_fast_binary_packing_accepts_exactly_what_the_general_path_accepts(schema, run, data):
     """pack() takes a fast path; with any field replaced, removed or added it must give the
     general path's bytes or raise its error."""
-    from shared.messages import _pack
+    from shared.binary import pack_general
 
     fields = dict(VALID[schema])
     for _ in range(data.draw(st.integers(0, 3))):
@@ -496,16 +526,16 @@ def test_fast_binary_packing_accepts_exactly_what_the_general_path_accepts(schem
             fields.pop(key, None)
         else:
             fields[key] = data.draw(field_values)
-    assert _outcome(lambda: pack(schema, run, **fields)) == _outcome(lambda: _pack(schema, run, fields))
+    assert _outcome(lambda: pack(schema, run, **fields)) == _outcome(lambda: pack_general(schema, run, fields))
 
 
 def test_fast_binary_packing_is_taken_for_valid_fields():
-    from shared.messages import _fast_pack, _pack
+    from shared.binary import fast_pack, pack_general
 
     for schema in BINARY_LAYOUTS:
-        fast = _fast_pack(schema, RUN, dict(VALID[schema]))
-        assert fast is not None and fast == _pack(schema, RUN, dict(VALID[schema]))
+        fast = fast_pack(schema, RUN, dict(VALID[schema]))
+        assert fast is not None and fast == pack_general(schema, RUN, dict(VALID[schema]))
     # an integer where a number is expected is valid, and packs as the float
     f = {**VALID["leader_state"], "x": 3}
-    assert _fast_pack("leader_state", RUN, f) == _pack("leader_state", RUN, f) == pack(
+    assert fast_pack("leader_state", RUN, f) == pack_general("leader_state", RUN, f) == pack(
         "leader_state", RUN, **{**f, "x": 3.0})

@@ -49,6 +49,22 @@ def test_a_handler_gets_the_messages_on_another_thread_through_the_link_and_not_
         node.close()
 
 
+def test_an_ack_on_the_key_of_another_follower_is_dropped_and_counted():
+    node = _node("n4")
+    try:
+        got = []
+        node.subscribe(node.keys.acks, "ack", handler=lambda m, k: got.append((m["node"], m["tick"])))
+        pub = node.session.declare_publisher(node.keys.ack("f0"))
+        time.sleep(0.2)
+        pub.put(pack("ack", RUN, node="f9", episode=0, tick=0, followers=1, learning=1))  # f9's ack on f0's key
+        pub.put(pack("ack", RUN, node="f0", episode=0, tick=1, followers=1, learning=1))
+        assert _wait(lambda: len(got) == 1), got
+        time.sleep(0.1)
+        assert got == [("f0", 1)] and node.rejected["ack"] == 1
+    finally:
+        node.close()
+
+
 def test_an_exception_in_a_handler_stops_the_node_and_is_kept():
     node = _node("n2")
     try:

@@ -35,7 +35,7 @@ MISSING_TICK = 7
 GAMMA = [{"episode": 0, "gamma_ave": 41.23456789012345, "sigma": 3.0000000000000004, "n": 1000},
          {"episode": 1, "gamma_ave": 17.1, "sigma": 0.1 + 0.2, "n": 1000},
          {"episode": 2, "gamma_ave": 9.87654321e-3, "sigma": 1e-300, "n": 7}]
-EXPECTED_REJECTED = {"json": 1, "version": 1, "run": 1, "nonfinite": 1, "range": 1, "key": 1}
+EXPECTED_REJECTED = {"json": 1, "version": 1, "run": 1, "nonfinite": 1, "range": 1, "key": 1, "sender": 1}
 
 
 def leader_fields(tick: int, episode: int = 0) -> dict:
@@ -142,6 +142,8 @@ def recorded(tmp_path_factory):
                 put(K.leader_state, nan, valid=False)
                 put(K.leader_state, raw({**good, "roll": 7}), valid=False)
                 put(f"{K.base}/bogus", encode("leader_state", RUN, **leader_fields(3)), valid=False)
+                # f2's state on f1's key: valid in itself, but not f1's
+                put(K.follower_state("f1"), encode("follower_state", RUN, **follower_fields("f2", 2, 3)), valid=False)
                 # a valid message of another run, on that run's keys: never seen by this recorder
                 pub_sess.put(Keys("otherrun").leader_state, encode("leader_state", "otherrun", **leader_fields(3)))
         token.undeclare()
