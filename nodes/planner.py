@@ -35,7 +35,7 @@ STRAGGLERS = 0.5
 may come after the leader's 'end': each follower acknowledges a tick before it sends its samples,
 and a lost one never comes). Faults that delay the planner's transition links in ticks hold the
 last ones until the next episode's first tick, so there every pass waits this long and those
-samples are folded with the next episode."""
+samples are folded with the next episode: the pass does not wait for those UAVs."""
 CONTINUOUS_STREAMS = 1 << 40
 """Random streams of the continuous passes: ``Trainer.episode`` = this + the pass's number, far
 above any episode, so that no pass draws what an episode's pass or another pass draws."""
@@ -59,10 +59,13 @@ class Samples:
         uav = (m["episode"], m["agent"], m["node"], m["follower"])
         self.last_tick[uav] = max(self.last_tick.get(uav, -1), m["tick"])
 
-    def complete(self, episode: int, steps: int) -> bool:
+    def complete(self, episode: int, steps: int, held=None) -> bool:
         """Every UAV that sent a transition in ``episode`` has sent that of its last step (each
-        UAV's stream comes in order, so the rest of its episode has come too)."""
-        return all(tick >= steps - 1 for key, tick in self.last_tick.items() if key[0] == episode)
+        UAV's stream comes in order, so the rest of its episode has come too). ``held(agent,
+        node)``: true for a UAV whose link holds its last samples until the next episode (a delay
+        in ticks), which is not waited for."""
+        return all(tick >= steps - 1 or (held is not None and held(key[1], key[2]))
+                   for key, tick in self.last_tick.items() if key[0] == episode)
 
     def fold(self, model_f, model_l, upto: int | None = None) -> int:
         """Fold the samples of episodes up to ``upto`` (all, for None) into the follower and leader
@@ -120,6 +123,15 @@ def run_from_args(args: argparse.Namespace) -> int:
     def fold(upto: int | None = None) -> None:
         buf.fold(tr.model_f, tr.model_l, upto)
 
+    held_links: dict[tuple[str, str], bool] = {}
+
+    def held(agent: str, name: str) -> bool:
+        """Whether this UAV's transitions come through a link delayed in ticks (cached per node)."""
+        if (agent, name) not in held_links:
+            key = node.keys.leader_transition if agent == "leader" else node.keys.follower_transition(name)
+            held_links[agent, name] = node.links.delays_in_ticks(key)
+        return held_links[agent, name]
+
     def take(item) -> None:
         nonlocal done, want_plan, last_end
         tag, m, _ = item
@@ -140,7 +152,8 @@ def run_from_args(args: argparse.Namespace) -> int:
             item = node.get(0.0)
         if args.mode == "episode" and want_plan is not None and not done:
             t_end = time.perf_counter() + STRAGGLERS
-            while not buf.complete(want_plan, steps["n"]) and time.perf_counter() < t_end and not node.stop.is_set():
+            while not buf.complete(want_plan, steps["n"], held) and time.perf_counter() < t_end \
+                    and not node.stop.is_set():
                 item = node.get(0.02)
                 if item is not None:
                     take(item)

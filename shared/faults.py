@@ -419,6 +419,12 @@ class ReceivingLinks:
     def rule_of(self, key: str) -> FaultRule | None:
         return self.config.rule_for(key, self.role, self.node)
 
+    def delays_in_ticks(self, key: str) -> bool:
+        """Whether the link of ``key`` can hold a message until a later tick: what it holds at an
+        episode's last tick comes out only with the next episode's ticks."""
+        rule = self.rule_of(key)
+        return rule is not None and rule.faults.unit == "ticks" and rule.faults.delays
+
     def _rx(self, key: str) -> _Rx:
         rx = self._links.get(key)
         if rx is None:

@@ -144,6 +144,22 @@ def test_a_leader_that_flies_an_episode_again_restarts_the_tick_clock():
     assert not rl.advance_tick(5, 29) and not rl.advance_tick(4, 3)  # a repeat, or an older tick: nothing
 
 
+def test_a_link_delayed_in_ticks_is_told_from_one_in_ms_or_a_lossy_one():
+    """ReceivingLinks.delays_in_ticks: what the planner's pass does not wait for at an episode's end."""
+    from shared.faults import ReceivingLinks
+
+    def links(text):
+        return ReceivingLinks(load_config(text), "planner", "planner", "flock/r", lambda item: None)
+
+    f0, lead = "flock/r/follower/f0/transition", "flock/r/leader/transition"
+    rl = links('[[link]]\nlink = "follower->planner"\nlatency = 1')
+    assert rl.delays_in_ticks(f0) and not rl.delays_in_ticks(lead)
+    assert not links('[[link]]\nlink = "follower->planner"\nlatency = 1\nunit = "ms"').delays_in_ticks(f0)
+    assert not links('[[link]]\nlink = "follower->planner"\nloss = 0.3').delays_in_ticks(f0)
+    assert links('[[link]]\nlink = "follower->planner"\nreorder = 0.1').delays_in_ticks(f0)
+    assert not links("").delays_in_ticks(f0)
+
+
 @pytest.mark.parametrize("text, words", [
     ('[[link]]\nlink = "leader->follower"\nloss_bad = 0.5', "apply only to Gilbert–Elliott bursts"),
     ('[[link]]\nlink = "leader->follower"\np_bg = 0.2', "apply only to Gilbert–Elliott bursts"),

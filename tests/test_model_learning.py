@@ -217,6 +217,10 @@ def test_the_planner_node_folds_transitions_in_the_trainers_order_whatever_their
     for n, i in enumerate(order):
         if n == last:
             assert not buf.complete(0, T)  # one UAV's last step of episode 0 is still to come
+            uav = (msgs[order[last]]["agent"], msgs[order[last]]["node"])
+            # unless its link holds it until the next episode (a delay in ticks): not waited for
+            assert buf.complete(0, T, held=lambda agent, name, u=uav: (agent, name) == u)
+            assert not buf.complete(0, T, held=lambda agent, name, u=uav: (agent, name) != u)
         buf.add(msgs[i])
     assert buf.complete(0, T) and buf.complete(1, T)
     assert buf.fold(got_f, got_l, upto=0) == 6 * T
