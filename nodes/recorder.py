@@ -147,6 +147,9 @@ class Recorder:
         self.liveliness_topic = f"{self.keys.base}/{LIVELINESS_TOPIC}"
         self.written = 0
         """Valid data messages written (liveliness events not included)."""
+        self.at_risk = 0
+        """Of :attr:`written`, those in a chunk whose closing failed (a full disk): the writer may
+        write them later, with the next chunk, or they may be lost; the file is the judge."""
         self.liveliness = 0
         self.rejected: Counter = Counter()
         self.topic_counts: Counter = Counter()
@@ -300,6 +303,7 @@ class Recorder:
                 try:
                     self._flush_chunk()
                 except Exception as exc:  # a full disk: reported, and the thread goes on draining the queue
+                    self.at_risk += self._pending
                     self._pending = 0
                     self._last_flush = time.monotonic()
                     self._write_failed(f"closing a chunk failed: {exc!r}")
@@ -413,19 +417,21 @@ class Recorder:
             rej = dict(self.rejected)
             ntopics = len(self.topic_counts)
         c = {"written": float(self.written), "rejected": float(sum(rej.values())), "topics": float(ntopics),
-             "liveliness": float(self.liveliness), "queued": float(self._queue.qsize())}
+             "liveliness": float(self.liveliness), "queued": float(self._queue.qsize()),
+             "at_risk": float(self.at_risk)}
         c.update({f"rejected_{k}": float(v) for k, v in rej.items()})
         return c
 
     def summary(self) -> dict[str, Any]:
         """``{"path", "messages", "rejected", "topics", ...}``: data messages written, samples
         rejected, channels in the file; ``rejected_by`` (reason → count), ``liveliness`` (events
-        written), ``complete`` (the file was finished), ``error``."""
+        written), ``at_risk`` (of the messages, those in a chunk whose writing failed), ``complete``
+        (the file was finished), ``error``."""
         with self._lock:
             rej = dict(self.rejected)
             ntopics = len(self.topic_counts)
         return {"path": str(self.path), "messages": self.written, "rejected": sum(rej.values()), "topics": ntopics,
-                "rejected_by": rej, "liveliness": self.liveliness,
+                "rejected_by": rej, "liveliness": self.liveliness, "at_risk": self.at_risk,
                 "complete": self._finished and self.error is None, "error": self.error}
 
 
@@ -542,7 +548,8 @@ def run_from_args(args: argparse.Namespace) -> int:
                       overwrite=args.force, new_file=args.new_file)
     finally:
         session.close()
-    print(json.dumps({k: summary[k] for k in ("path", "messages", "rejected", "topics", "rejected_by")}), flush=True)
+    print(json.dumps({k: summary[k] for k in ("path", "messages", "rejected", "topics", "rejected_by", "at_risk")}),
+          flush=True)
     return 0 if summary["error"] is None else 1
 
 

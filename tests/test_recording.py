@@ -419,6 +419,7 @@ def test_a_failed_chunk_close_is_reported_and_the_recording_goes_on(tmp_path):
         rec.feed(K.leader_state, encode("leader_state", RUN, **leader_fields(k)), T0 + k)
     s = rec.stop()
     assert s["rejected_by"].get("write_error") == 1 and s["messages"] == 10
+    assert s["at_risk"] == 5  # the five in the chunk that failed (here written later, with the next one)
     ticks = [m["tick"] for _, m in read_recording(path).topics[K.leader_state].messages]
     assert ticks[-5:] == [5, 6, 7, 8, 9]
 
