@@ -6,7 +6,9 @@
   most a lockstep tick with 5 follower processes could reach with this stack on this machine;
 - the lockstep tick rate of `swarm up` with 5 follower processes (no evaluator, no
   recorder, no planner), beside those floors: three swarms one after the other (the load of
-  this shared machine changes from minute to minute), their median against the target;
+  this shared machine changes from minute to minute), their median against the target, each
+  followed by a swarm whose leader keeps the CPUs from halting (``--keep-awake``, one
+  SCHED_IDLE spinner per CPU, nodes/idler.py), and the ratio of each such pair;
 - the planner node's throughput (TD updates per second) against the in-process planner's,
   like for like: the swarm with --plan-barrier (the planner plans while on-line flight
   waits, as Algorithm 2 does in process) against the in-process trainer flying the same
@@ -145,6 +147,17 @@ def main() -> None:
     print(f"Zenoh round trip on loopback: median {rtt['median_s'] * 1e3:.3f} ms, p90 {rtt['p90_s'] * 1e3:.3f} ms "
           f"-> floor {rtt['floor_ticks_per_s']:.0f} ticks/s")
 
+    from nodes import idler
+
+    spinners = idler.start(os.cpu_count() or 2)
+    try:
+        rtt_awake = zenoh_rtt()
+    finally:
+        idler.stop(spinners)
+    res["zenoh_rtt_keep_awake"] = rtt_awake
+    print(f"the same with a SCHED_IDLE spinner per CPU (nodes/idler.py): median {rtt_awake['median_s'] * 1e3:.3f} ms, "
+          f"p90 {rtt_awake['p90_s'] * 1e3:.3f} ms")
+
     fan = fan_floor(5)
     res["fan_out_floor"] = fan
     fc = fan["cpu_s_per_round"]
@@ -152,28 +165,41 @@ def main() -> None:
           f"({fan['complete']}/{fan['rounds']} complete); CPU per round: pinger {fc['pinger'] * 1e6:.0f} µs, "
           f"each echo {fc['echo_mean'] * 1e6:.0f} µs, all {fc['all'] * 1e3:.2f} ms")
 
-    runs = []
-    for i in range(a.lockstep_runs):  # one swarm after the other: the machine's load changes from run to run
-        s, _ = swarm(["--episodes", str(a.episodes), "--followers", "5", "--planner-agents", "0", "--no-recorder",
-                      "--no-evaluator"], f"bl{os.getpid()}x{i}", out)
-        lead = s["leader"]
-        fol = [v for k, v in s["node_summaries"].items() if k.startswith("follower")]
-        cpu = {"leader": lead["cpu_seconds"] / lead["ticks"],
-               "follower_mean": sum(f["cpu_seconds"] / max(1, f["ticks"]) for f in fol) / len(fol)}
-        cpu["all"] = cpu["leader"] + len(fol) * cpu["follower_mean"]
-        runs.append({"ticks_per_s": lead["ticks_per_s"], "ticks": lead["ticks"], "timeouts": lead["tick_timeouts"],
-                     "cpu_s_per_tick": cpu})
-        print(f"lockstep run {i + 1}, 5 follower processes: {lead['ticks_per_s']:.0f} ticks/s over {lead['ticks']} "
-              f"ticks; CPU per tick: leader {cpu['leader'] * 1e6:.0f} µs, each follower "
-              f"{cpu['follower_mean'] * 1e6:.0f} µs, all {cpu['all'] * 1e3:.2f} ms", flush=True)
-    med = statistics.median(r["ticks_per_s"] for r in runs)
-    res["lockstep"] = {"runs": runs, "median_ticks_per_s": med, "ratio_to_rtt_floor": med / rtt["floor_ticks_per_s"],
-                       "ratio_to_fan_out_floor": med / fan["rounds_per_s"]}
-    print(f"lockstep, 5 follower processes: median {med:.0f} ticks/s over {len(runs)} runs "
-          f"({min(r['ticks_per_s'] for r in runs):.0f}-{max(r['ticks_per_s'] for r in runs):.0f}; "
-          f"{res['lockstep']['ratio_to_rtt_floor']:.2f} of the round-trip floor, "
-          f"{res['lockstep']['ratio_to_fan_out_floor']:.2f} of the fan-out floor); target >= 1000 "
-          "(at 1000 ticks/s two cores allow at most 2 ms of CPU per tick)")
+    # lockstep swarms one after the other (the machine's load changes from run to run), each plain
+    # swarm followed by one whose leader keeps the CPUs awake (--keep-awake, SCHED_IDLE spinners)
+    spin = os.cpu_count() or 2
+    runs: dict[str, list] = {"plain": [], "keep_awake": []}
+    for i in range(a.lockstep_runs):
+        for mode, extra in (("plain", []), ("keep_awake", ["--keep-awake", str(spin)])):
+            s, _ = swarm(["--episodes", str(a.episodes), "--followers", "5", "--planner-agents", "0", "--no-recorder",
+                          "--no-evaluator", *extra], f"bl{os.getpid()}x{i}{mode[0]}", out)
+            lead = s["leader"]
+            fol = [v for k, v in s["node_summaries"].items() if k.startswith("follower")]
+            cpu = {"leader": lead["cpu_seconds"] / lead["ticks"],
+                   "follower_mean": sum(f["cpu_seconds"] / max(1, f["ticks"]) for f in fol) / len(fol)}
+            cpu["all"] = cpu["leader"] + len(fol) * cpu["follower_mean"]
+            runs[mode].append({"ticks_per_s": lead["ticks_per_s"], "ticks": lead["ticks"],
+                               "timeouts": lead["tick_timeouts"], "cpu_s_per_tick": cpu})
+            label = "" if mode == "plain" else f", --keep-awake {spin}"
+            print(f"lockstep run {i + 1}, 5 follower processes{label}: {lead['ticks_per_s']:.0f} ticks/s over "
+                  f"{lead['ticks']} ticks; CPU per tick: leader {cpu['leader'] * 1e6:.0f} µs, each follower "
+                  f"{cpu['follower_mean'] * 1e6:.0f} µs, all {cpu['all'] * 1e3:.2f} ms", flush=True)
+    res["lockstep"] = {}
+    for mode, rs in runs.items():
+        med = statistics.median(r["ticks_per_s"] for r in rs)
+        res["lockstep"][mode] = {"runs": rs, "median_ticks_per_s": med,
+                                 "ratio_to_rtt_floor": med / rtt["floor_ticks_per_s"],
+                                 "ratio_to_fan_out_floor": med / fan["rounds_per_s"]}
+        label = "" if mode == "plain" else f" with --keep-awake {spin}"
+        print(f"lockstep, 5 follower processes{label}: median {med:.0f} ticks/s over {len(rs)} runs "
+              f"({min(r['ticks_per_s'] for r in rs):.0f}-{max(r['ticks_per_s'] for r in rs):.0f}; "
+              f"{res['lockstep'][mode]['ratio_to_rtt_floor']:.2f} of the round-trip floor, "
+              f"{res['lockstep'][mode]['ratio_to_fan_out_floor']:.2f} of the fan-out floor); target >= 1000"
+              + (" (at 1000 ticks/s two cores allow at most 2 ms of CPU per tick)" if mode == "plain" else ""))
+    pairs = [k["ticks_per_s"] / p["ticks_per_s"] for p, k in zip(runs["plain"], runs["keep_awake"], strict=True)]
+    res["lockstep"]["keep_awake_over_plain"] = pairs
+    print("lockstep with --keep-awake over the plain swarm flown just before it: "
+          + ", ".join(f"{r:.2f}" for r in pairs) + f" (median {statistics.median(pairs):.2f})")
 
     # planner throughput, like for like: the same episodes, settings and seed in process and in
     # the swarm with --plan-barrier (planning while on-line flight waits, as Algorithm 2 does)

@@ -25,6 +25,7 @@ from swarm.grid import Q_SHAPE
 from swarm.params import model_by_name
 from swarm.trainer import LEADER, LearnerConfig, Trainer
 
+from . import idler
 from .common import Node, add_common, add_model_args, load_faults
 
 
@@ -39,6 +40,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-rate", type=float, default=0.0,
                    help="Lockstep: at most this many ticks per second, e.g. to watch a run or to soak it "
                         "(0: as fast as the followers allow).")
+    p.add_argument("--keep-awake", type=int, default=0, metavar="N",
+                   help="Lockstep: keep N CPUs from halting between the tick's messages with spinners at the lowest "
+                        "priority (SCHED_IDLE; they run only when nothing else would), for the run's duration. "
+                        "Raises the tick rate on virtual machines whose idle vCPUs wake slowly, at the price of "
+                        "CPUs that show as busy (nodes/idler.py). 0: none (default).")
     p.add_argument("--wait-followers", type=int, default=0,
                    help="Before the first episode, wait until this many follower nodes are alive.")
     p.add_argument("--wait-nodes", default="",
@@ -91,6 +97,8 @@ def check_args(args: argparse.Namespace) -> None:
         bad("--wait-followers and --startup-timeout must be >= 0")
     if args.eval_barrier < 0:
         bad("--eval-barrier must be >= 0")
+    if not 0 <= args.keep_awake <= 256:
+        bad("--keep-awake must be between 0 and 256")
     if args.checkpoint_every < 1:
         bad("--checkpoint-every must be >= 1")
     if (args.create_table or args.resume) and not args.table:
@@ -398,6 +406,9 @@ def run_from_args(args: argparse.Namespace) -> int:
     lockstep = args.clock == "lockstep"
     pumped = lockstep and args.max_rate == 0  # ticks advanced by the thread that completes them (TickPump)
     plan_expected: set[str] = set()
+    # (stopped after the episodes; should this process die first, each spinner sees it and exits)
+    spinners = idler.start(args.keep_awake) if lockstep else []
+    node.counters["keep_awake"] = len(spinners)
     t0, cpu0 = time.perf_counter(), time.process_time()
     for e in range(first, args.episodes):
         if node.stop.is_set():
@@ -478,6 +489,7 @@ def run_from_args(args: argparse.Namespace) -> int:
                 and time.perf_counter() < t_wait and not node.stop.is_set():
             handle(node.get(0.05))
     elapsed, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+    idler.stop(spinners)
     stopped = node.stop.is_set()
     # 'done' names the episodes flown (all of them, or where a stop cut the run short): the evaluator's
     # final point is labelled with it
@@ -492,7 +504,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             table.unlink()
     node.close({"node": node.name, "role": "leader", "episodes": int(node.counters["episodes"]), "ticks": ticks,
                 "tick_timeouts": timeouts, "seconds": elapsed, "ticks_per_s": ticks / elapsed if elapsed else 0.0,
-                "cpu_seconds": cpu,
+                "cpu_seconds": cpu, "keep_awake": len(spinners),
                 "first_episode": first, "table": how, "stopped": stopped,
                 "checkpoints": int(node.counters["checkpoints"])})
     return 0

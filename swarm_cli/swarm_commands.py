@@ -90,10 +90,14 @@ def node(ctx, role, node_args):
 @click.option("--restart", type=click.IntRange(0), default=0, show_default=True,
               help="Restart a node that crashes (exits with an error) up to N times while the run lasts: the leader "
                    "with --resume, the recorder with --new-file, the others unchanged (docs/emulator.md).")
+@click.option("--keep-awake", type=click.IntRange(0, 256), default=0, show_default=True, metavar="N",
+              help="Lockstep: N spinners at the lowest priority (SCHED_IDLE) keep the CPUs from halting between the "
+                   "tick's messages, which raises the tick rate on VMs whose idle vCPUs wake slowly; the CPUs then "
+                   "show as busy. Started and stopped by the leader (nodes/idler.py).")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary (with every node's pid) as the last line.")
 def up(episodes, followers, count, model_name, seed, alpha, planner_agents, planner_budget, planner_mode, plan_barrier,
        clock, speed, stride, baseline, run_id, out_dir, no_recorder, no_evaluator, deadline, faults, zenoh_config,
-       staleness, wire, restart, as_json):
+       staleness, wire, restart, keep_awake, as_json):
     """Launch a whole swarm on this machine: leader, followers, planner, evaluator, recorder.
 
     Every node is its own process, talking over Zenoh (peers on loopback, no router, no
@@ -141,7 +145,7 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
                    speed=speed, stride=stride,
                    baseline=baseline, out=out_dir, recorder=not no_recorder, evaluator=not no_evaluator, faults=faults,
                    staleness=staleness, deadline=deadline, zenoh_config=zenoh_config, wire=wire,
-                   restart=restart)
+                   restart=restart, keep_awake=keep_awake)
     from .swarm_up import LaunchError, check_out
 
     try:

@@ -53,6 +53,8 @@ class UpConfig:
     extra: dict[str, list[str]] = field(default_factory=dict)
     restart: int = 0
     """Restart a node that exits with an error (a crash) up to this many times while the run lasts."""
+    keep_awake: int = 0
+    """Spinners the leader keeps at SCHED_IDLE for a lockstep run (``--keep-awake``, nodes/idler.py)."""
 
 
 @dataclass
@@ -249,6 +251,8 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
                    str(cfg.stride if cfg.evaluator else 0)]
     if cfg.plan_barrier and cfg.planner:
         leader_args.append("--plan-barrier")
+    if cfg.keep_awake:
+        leader_args += ["--keep-awake", str(cfg.keep_awake)]
     procs: list[Proc] = []
     summary: dict[str, Any] = {"run": run, "table": table_name, "endpoint": endpoint, "recording": str(rec_path),
                                "out": str(out)}

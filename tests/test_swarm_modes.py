@@ -103,7 +103,7 @@ def test_ctrl_c_stops_every_node_and_removes_the_segment(tmp_path):
 
     run = f"int{os.getpid()}"
     cmd = [sys.executable, "-m", "swarm_cli.main", "up", "--episodes", "500", "--followers", "2", "--planner-agents",
-           "2000", "--run", run, "--out", str(tmp_path), "--json"]
+           "2000", "--run", run, "--out", str(tmp_path), "--json", "--keep-awake", "1"]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     t_end = time.time() + 120
     seen = ""
@@ -121,6 +121,21 @@ def test_ctrl_c_stops_every_node_and_removes_the_segment(tmp_path):
     assert len(eps) == len(set(eps))  # no episode evaluated twice (its start, then the stop)
     assert procs_of(run) == []
     assert not Path(f"/dev/shm/flocking-{run}").exists()
+    # the leader's keep-awake spinner ran, and went with it
+    assert s["leader"]["keep_awake"] == 1
+    assert _cmdlines_with(b"nodes.idler\0" + str(s["pids"]["leader"]).encode()) == []
+
+
+def _cmdlines_with(part: bytes) -> list[str]:
+    """Pids of the processes whose command line contains ``part`` (arguments joined by NUL)."""
+    found = []
+    for d in os.listdir("/proc"):
+        try:
+            if d.isdigit() and part in Path(f"/proc/{d}/cmdline").read_bytes():
+                found.append(d)
+        except OSError:  # gone meanwhile
+            pass
+    return found
 
 
 def _wait_for_token(ep: str, key: str, timeout: float = 60.0) -> None:
