@@ -41,13 +41,18 @@ class MessageError(ValueError):
     """A received message that fails validation; the message is dropped."""
 
 
-def _num(lo: float | None = None, hi: float | None = None) -> dict[str, Any]:
-    d: dict[str, Any] = {"type": "number"}
+def _ranged(kind: str, lo: float | None, hi: float | None) -> dict[str, Any]:
+    """A JSON Schema number or integer, with its bounds where given."""
+    d: dict[str, Any] = {"type": kind}
     if lo is not None:
         d["minimum"] = lo
     if hi is not None:
         d["maximum"] = hi
     return d
+
+
+def _num(lo: float | None = None, hi: float | None = None) -> dict[str, Any]:
+    return _ranged("number", lo, hi)
 
 
 INT_MAX = 2 ** 63 - 1
@@ -56,12 +61,7 @@ kernels take them): a larger one would overflow where a node uses it."""
 
 
 def _int(lo: int | None = 0, hi: int | None = INT_MAX) -> dict[str, Any]:
-    d: dict[str, Any] = {"type": "integer"}
-    if lo is not None:
-        d["minimum"] = lo
-    if hi is not None:
-        d["maximum"] = hi
-    return d
+    return _ranged("integer", lo, hi)
 
 
 POS = _num(-1e7, 1e7)
