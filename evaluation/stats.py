@@ -88,8 +88,11 @@ class TTestRow:
 
         Choice for infinities: ``lower`` of an H2 row stays ``float('-inf')`` (no string, no
         ``None``) so the dict round-trips losslessly. ``json.dumps`` (default ``allow_nan=True``)
-        writes it as ``-Infinity`` and ``json.loads`` reads it back as ``-inf``; a caller that
-        needs strict RFC 8259 JSON must map non-finite floats itself.
+        writes it as ``-Infinity`` and ``json.loads`` reads it back as ``-inf``. The project's
+        summaries are strict RFC 8259 JSON (``shared.strict_json``), where it is ``null``: in a
+        row, an H2 row's ``lower`` is null (−∞), and ``t`` is null only for samples whose
+        difference has a zero standard error and a non-zero mean (t = ±∞, its sign that of
+        ``mean_diff``; see :func:`_rows`).
         """
         out: dict[str, str | int | float] = {}
         for key, value in asdict(self).items():
@@ -139,7 +142,16 @@ def _rows(
     se: float,
     confidence: float,
 ) -> tuple[TTestRow, TTestRow]:
-    """Build the (H1, H2) rows; intervals are ``mean_diff ± q * se`` with Student-t quantiles."""
+    """Build the (H1, H2) rows; intervals are ``mean_diff ± q * se`` with Student-t quantiles.
+
+    Samples that cannot be told apart at all (a zero standard error and a zero mean difference:
+    identical paired samples, or two equal constant ones), where scipy's t is 0/0 = NaN, get the
+    limit of samples that differ by nothing: t = 0, p = 1 (H1) and p = 0.5 (H2), what scipy gives
+    two identical samples that are not constant; the interval is then [0, 0]. A zero standard
+    error with a non-zero difference keeps scipy's t = ±inf and its p-values."""
+    if se == 0.0 and mean_diff == 0.0 and (math.isnan(t_two) or math.isnan(t_less)):
+        t_two = t_less = 0.0
+        p_two, p_less = 1.0, 0.5
     q_two = float(stats.t.ppf(1.0 - (1.0 - confidence) / 2.0, dof))
     q_one = float(stats.t.ppf(confidence, dof))
     d, sd = float(mean_diff), float(std_dev)
@@ -276,6 +288,8 @@ def paired_rows(
 
 
 def _fmt_float(value: float) -> str:
+    if math.isnan(value):
+        return "NaN"
     if math.isinf(value):
         return "-Inf" if value < 0 else "Inf"
     return f"{value:.3f}"

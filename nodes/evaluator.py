@@ -1,17 +1,20 @@
 """The evaluator: at the start of every ``--stride``-th episode it snapshots the greedy policy
 of the shared table, flies it over the controlled set, and publishes Γ_Ave and σ (the
-learning curve). At the end it evaluates the final table and, given ``--baseline``,
-compares it with the thesis's t-tests."""
+learning curve). At the end (the clock's ``done``) it waits for the followers and the planner
+to leave, so that it evaluates the table they leave (the launcher's ``final_q.npz``), and, given
+``--baseline``, compares it with the thesis's t-tests."""
 
 from __future__ import annotations
 
 import argparse
-import json
+import sys
+import time
 
 import numpy as np
 
 from evaluation.evalset import make_evalset
 from evaluation.gamma import Evaluator
+from shared import strict_json
 from swarm.params import model_by_name
 
 from .common import Node, add_common
@@ -25,6 +28,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stride", type=int, default=1, help="Evaluate every STRIDE episodes.")
     p.add_argument("--baseline", default=None, help="Policy to compare the final table with, e.g. qdp_M1.npz:6.")
     p.add_argument("--trajectories", type=int, default=1000, help="Trajectories of the controlled set.")
+    p.add_argument("--settle-timeout", type=float, default=120.0,
+                   help="At the run's end, the longest wait [s] for the nodes that write into the table (followers, "
+                        "planner) to leave before the final table is evaluated: a planner may be in the middle of a "
+                        "pass when the leader says 'done'.")
 
 
 def run_from_args(args: argparse.Namespace) -> int:
@@ -32,6 +39,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         raise ValueError(f"--stride must be >= 1, got {args.stride}")
     if args.trajectories < 2:
         raise ValueError(f"--trajectories must be >= 2 (σ needs two), got {args.trajectories}")
+    if not args.settle_timeout >= 0:
+        raise ValueError(f"--settle-timeout must be >= 0, got {args.settle_timeout}")
     model = model_by_name(args.model)
     node = Node(args, "evaluator")
     table = attach_table(args.table, args.run, 30.0, writer=False)
@@ -42,6 +51,7 @@ def run_from_args(args: argparse.Namespace) -> int:
 
         base = load_policy(args.baseline)
     node.subscribe(node.keys.clock, "clock")
+    writers = {role: node.watch_alive(role) for role in ("follower", "planner")}
     node.ready()
     curve = []
     # the snapshot goes into one buffer, allocated once: a fresh 80-MB array at every evaluation
@@ -61,15 +71,30 @@ def run_from_args(args: argparse.Namespace) -> int:
         node.status("running")
         return g
 
+    def settle() -> bool:
+        """Wait until no follower or planner is alive (their liveliness tokens go as they close, or
+        as they crash), at most --settle-timeout s: the final table is the one they leave."""
+        t_end = time.monotonic() + args.settle_timeout
+        while any(writers.values()) and time.monotonic() < t_end and not node.stop.is_set():
+            node.get(0.05)
+        left = sorted(n for alive in writers.values() for n in alive)
+        if left:
+            print(f"[{node.name}] the final table is evaluated while {', '.join(left)} may still write into it "
+                  f"(--settle-timeout {args.settle_timeout:g} s)", file=sys.stderr)
+        node.counters["settled"] = float(not left)
+        return not left
+
     final = None
+    settled = None
     while not node.stop.is_set():
         item = node.get(0.2)
-        if item is None:
+        if item is None or item[0] != "clock":
             continue
         m = item[1]
         if m["phase"] == "start" and m["episode"] % args.stride == 0:
             evaluate(m["episode"])
         elif m["phase"] == "done":
+            settled = settle()
             if curve and curve[-1]["episode"] == m["episode"]:
                 # stopped in the middle of an episode whose start was evaluated: that point stays the
                 # curve's last; the final table is flown for the t-tests only
@@ -77,7 +102,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             else:
                 final = evaluate(m["episode"])
             break
-    summary = {"node": node.name, "role": "evaluator", "curve": curve}
+    summary = {"node": node.name, "role": "evaluator", "curve": curve, "settled": settled}
     if final is not None and base is not None:
         from evaluation.stats import paired_rows, two_sample_rows
 
@@ -88,5 +113,5 @@ def run_from_args(args: argparse.Namespace) -> int:
                                                   *paired_rows("swarm", final, g_base))]
     table.close()
     node.close()
-    print(json.dumps(summary, default=lambda o: None if o != o else o).replace("-Infinity", "null"), flush=True)
+    print(strict_json.dumps(summary), flush=True)
     return 0

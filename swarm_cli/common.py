@@ -2,32 +2,18 @@
 
 from __future__ import annotations
 
-import json
-import math
 from typing import Any
 
 import click
-import numpy as np
 
+from shared import strict_json
 from swarm.params import Cost, Model, model_by_name
 
 MODEL_HELP = "Model preset: M1 (Experiment I) or M2 (Experiment II, disturbed followers)."
 
 
-def _json_safe(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, (np.floating, np.integer)):
-        return _json_safe(obj.item())
-    return obj
-
-
 def emit_json(obj: dict[str, Any]) -> None:
-    click.echo(json.dumps(_json_safe(obj), allow_nan=False))
+    click.echo(strict_json.dumps(obj))
 
 
 def progress(msg: str) -> None:

@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from shared import strict_json
+
 
 @dataclass
 class UpConfig:
@@ -309,7 +311,7 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
         say(f"  warning: {w}")
     if summary["curve"]:
         summary["plots"] = {"learning_curve": curve_plot(summary["curve"], ev.get("baseline"), out, run, cfg, say)}
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    (out / "summary.json").write_text(strict_json.dumps(summary, indent=1))
     return summary
 
 

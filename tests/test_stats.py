@@ -368,3 +368,20 @@ def test_markdown_p_format_threshold(p, shown):
     assert f"| P | 3.500 | 1998 | {shown} | 0.500 | 2.000 | 0.100 | 0.900 |" in format_markdown(
         [row]
     )
+
+
+def test_samples_that_cannot_be_told_apart_get_t_0_and_p_1_in_both_tests():
+    """Identical paired samples, or two equal constant samples: scipy's t is 0/0 = NaN; ours is
+    the limit of samples that differ by nothing, the same in the paired and the two-sample test."""
+    x = np.array([3.0, 1.0, 4.0, 1.0, 5.0])
+    const = np.full(5, 2.5)
+    for rows in (paired_rows("same", x, x), two_sample_rows("const", const, const), paired_rows("const", const, const),
+                 two_sample_rows_from_stats("const", 2.5, 0.0, 5, 2.5, 0.0, 5)):
+        h1, h2 = rows
+        assert (h1.t, h1.p, h2.t, h2.p) == (0.0, 1.0, 0.0, 0.5), rows
+        assert (h1.lower, h1.upper, h2.upper) == (0.0, 0.0, 0.0) and h2.lower == -math.inf
+    h1, h2 = two_sample_rows("same", x, x)  # not constant: scipy's own answer, unchanged
+    assert (h1.t, h1.p, h2.p) == (0.0, 1.0, 0.5)
+    h1, h2 = paired_rows("shift", x - 1.0, x)  # a constant non-zero difference: scipy's ±inf stays
+    assert h1.t == -math.inf and h1.p == 0.0 and h2.p == 0.0
+    assert "NaN" not in format_markdown([*paired_rows("same", x, x)])

@@ -39,6 +39,29 @@ def test_swarm_learns(swarm_run):
     assert curve[-1]["gamma_ave"] < 0.85 * curve[0]["gamma_ave"]
 
 
+def test_the_final_point_is_the_gamma_of_the_table_the_run_leaves(swarm_run, tmp_path):
+    """The evaluator flies the final table once the followers and the planner have left (a pass
+    may still be running at 'done'): its last point is Γ of final_q.npz, exactly; summary.json is
+    strict JSON."""
+    from evaluation.evalset import make_evalset
+    from evaluation.gamma import Evaluator
+    from swarm.params import M1
+    from swarm_cli.storage import load_q
+
+    run, summary, _ = swarm_run
+    assert summary["node_summaries"]["evaluator"]["settled"] is True
+    q, _ = load_q(Path(summary["final_table"]))
+    g = Evaluator.build(M1, evalset=make_evalset(n=1000)).gamma_q(q)
+    assert summary["curve"][-1]["gamma_ave"] == float(g.mean())
+    assert summary["curve"][-1]["sigma"] == float(g.std(ddof=1))
+
+    def refuse(token):
+        raise AssertionError(f"non-standard JSON token {token}")
+
+    text = (Path(summary["final_table"]).parent / "summary.json").read_text()
+    assert json.loads(text, parse_constant=refuse)["run"] == run
+
+
 def test_the_learning_curve_is_plotted_into_the_run_folder(swarm_run):
     run, summary, res = swarm_run
     png = Path(summary["plots"]["learning_curve"])
