@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mcap.exceptions import EndOfFile, McapError
+from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
 from mcap.records import Channel, Footer, Message, Schema
 from mcap.stream_reader import StreamReader
 
@@ -61,6 +61,9 @@ class Recording:
     """Why reading stopped early, if it did."""
     orphans: int = 0
     """Messages of a channel never defined in the part read (should be 0)."""
+    skipped: list[dict[str, Any]] = field(default_factory=list)
+    """Damaged records (a chunk whose CRC or compression fails) that were skipped, each
+    ``{offset, bytes, error}``: their messages are missing, the rest of the file was read."""
 
     @property
     def message_count(self) -> int:
@@ -94,6 +97,8 @@ def read_recording(path: str | Path) -> Recording:
     truncated = True
     error: str | None = None
     orphans = 0
+    skipped: list[dict[str, Any]] = []
+    size = path.stat().st_size
     with open(path, "rb") as f:
         head = f.read(len(MAGIC))
         if len(head) == len(MAGIC) and head != MAGIC:
@@ -101,61 +106,101 @@ def read_recording(path: str | Path) -> Recording:
         if len(head) < len(MAGIC):
             if not MAGIC.startswith(head):
                 raise ValueError(f"{path} is not an MCAP file")
-            return Recording(path, topics, True, f"file of {len(head)} bytes ends inside the magic", 0)
+            return Recording(path, topics, True, "the file is empty" if not head else
+                             f"the file ends at byte {len(head)}, inside the MCAP magic", 0)
         f.seek(0)
         # Sequential reading needs no summary; validate_crcs checks each chunk's CRC, and a
-        # chunk is yielded only once it is complete, so a cut chunk is dropped whole.
-        reader = StreamReader(f, validate_crcs=True, record_size_limit=None)
-        try:
-            for record in reader.records:
-                if isinstance(record, Schema):
-                    schemas[record.id] = record
-                elif isinstance(record, Channel):
-                    if record.id in channels:
-                        continue
-                    sch = schemas.get(record.schema_id)
-                    name = sch.name if sch is not None else None
-                    doc = None
-                    if sch is not None and sch.encoding == "jsonschema":
+        # chunk is yielded only once it is complete, so a cut chunk is dropped whole. No record
+        # can be longer than the file: a damaged length is refused rather than read for ever.
+        reader = StreamReader(f, validate_crcs=True, record_size_limit=size)
+        last_good = 0  # where the last record read whole ends
+        while True:
+            try:
+                for record in reader.records:
+                    last_good = f.tell()
+                    if isinstance(record, Schema):
+                        schemas[record.id] = record
+                    elif isinstance(record, Channel):
+                        if record.id in channels:
+                            continue
+                        sch = schemas.get(record.schema_id)
+                        name = sch.name if sch is not None else None
+                        doc = None
+                        if sch is not None and sch.encoding == "jsonschema":
+                            try:
+                                doc = json.loads(sch.data)
+                            except ValueError:
+                                doc = None
+                        td = topics.get(record.topic)
+                        if td is None:
+                            td = TopicData(record.topic, name, _node_of(record.topic, record, name), schema_data=doc,
+                                           message_encoding=record.message_encoding)
+                            topics[record.topic] = td
+                        channels[record.id] = td
+                    elif isinstance(record, Message):
+                        td = channels.get(record.channel_id)
+                        if td is None:
+                            orphans += 1
+                            continue
                         try:
-                            doc = json.loads(sch.data)
-                        except ValueError:
-                            doc = None
-                    td = topics.get(record.topic)
-                    if td is None:
-                        td = TopicData(record.topic, name, _node_of(record.topic, record, name), schema_data=doc,
-                                       message_encoding=record.message_encoding)
-                        topics[record.topic] = td
-                    channels[record.id] = td
-                elif isinstance(record, Message):
-                    td = channels.get(record.channel_id)
-                    if td is None:
-                        orphans += 1
-                        continue
-                    try:
-                        msg = json.loads(record.data)
-                    except (ValueError, UnicodeDecodeError):
-                        msg = None
-                    if isinstance(msg, dict):
-                        td.messages.append((record.log_time, msg))
-                    else:  # not JSON, or JSON that is not an object: no message of this project
-                        td.undecodable += 1
-                elif isinstance(record, Footer):
-                    truncated = False  # the trailing magic is still checked by the reader
-            if truncated:
-                error = "no footer"
-        except EndOfFile:
-            truncated = True
-            error = f"the file ends inside a record (a file of {path.stat().st_size} bytes, no footer)"
-        except (McapError, struct.error, EOFError, ValueError, OSError) as exc:
-            truncated = True
-            error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-        except Exception as exc:  # e.g. a decompression error on a damaged chunk
-            truncated = True
-            error = f"{type(exc).__name__}: {exc}"
+                            msg = json.loads(record.data)
+                        except (ValueError, UnicodeDecodeError):
+                            msg = None
+                        if isinstance(msg, dict):
+                            td.messages.append((record.log_time, msg))
+                        else:  # not JSON, or JSON that is not an object: no message of this project
+                            td.undecodable += 1
+                    elif isinstance(record, Footer):
+                        truncated = False  # the trailing magic is still checked by the reader
+                if truncated:
+                    error = f"the file ends at byte {size} without a footer"
+                break
+            except (EndOfFile, struct.error, EOFError, RecordLengthLimitExceeded) as exc:
+                # a short read, or a record longer than the file: the file ends inside a record (a
+                # length beyond the end is a cut as far as anything can tell)
+                if f.tell() < size and not isinstance(exc, RecordLengthLimitExceeded):
+                    error = _unreadable(last_good, size, exc)  # a short read before the end: damage
+                else:
+                    error = _cut(last_good, size)
+                truncated = True
+                break
+            except Exception as exc:  # noqa: BLE001 - a bad CRC, a damaged compressed chunk, a bad record
+                end = f.tell()
+                if end >= size:  # a record that runs to the end of a file without footer: cut inside it
+                    error = _cut(last_good, size)
+                elif end > last_good:
+                    # the damaged record was read whole (its frame is sound): skip it, read on after it
+                    skipped.append({"offset": last_good, "bytes": end - last_good, "error": _describe(exc)})
+                    last_good = end
+                    reader = StreamReader(f, skip_magic=True, validate_crcs=True, record_size_limit=size)
+                    continue
+                else:
+                    error = _unreadable(last_good, size, exc)
+                truncated = True
+                break
     for td in topics.values():
         td.messages.sort(key=lambda m: m[0])  # stable: file order among equal times
-    return Recording(path, topics, truncated, error, orphans)
+    return Recording(path, topics, truncated, error, orphans, skipped)
+
+
+def _describe(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+
+
+def _cut(last_good: int, size: int) -> str:
+    """Why a file that simply stops (a killed recorder) was read no further."""
+    if size <= len(MAGIC):
+        return f"the file holds only the {size}-byte MCAP magic: no record"
+    if last_good >= size:
+        return f"the file ends at byte {size}, after its last complete record, without a footer"
+    if last_good <= len(MAGIC):
+        return f"the file ends at byte {size}, inside its first record (nothing after the MCAP magic is whole)"
+    return f"the file ends at byte {size}, inside the record that starts at byte {last_good} (cut short: no footer)"
+
+
+def _unreadable(last_good: int, size: int, exc: BaseException) -> str:
+    return (f"unreadable record at byte {last_good} of {size} ({_describe(exc)}): the rest of the file, "
+            f"{size - last_good} bytes, was not read")
 
 
 # --- analysis -----------------------------------------------------------------------------
@@ -277,6 +322,15 @@ def _is_tick(m: dict[str, Any]) -> bool:
     return all(isinstance(m.get(k), int) and not isinstance(m.get(k), bool) for k in ("episode", "tick"))
 
 
+def _rate(times: list[int]) -> float | None:
+    """Messages per second over a stream's log times (ns, any order): (count − 1) / span, the
+    intervals per second; None below two messages or over a zero span."""
+    if len(times) < 2:
+        return None
+    span = (max(times) - min(times)) / 1e9
+    return (len(times) - 1) / span if span > 0 else None
+
+
 def _max_gap(times: list[int]) -> float | None:
     if len(times) < 2:
         return None
@@ -310,7 +364,9 @@ def analyze(path: str | Path | Recording, out_dir: str | Path | None = None,
 
     Returns a dict: ``gamma`` (the Γ_Ave series as published: {episode, gamma_ave, sigma, n}),
     ``topics`` (topic → {count, rate_hz, node, schema}; ``rate_hz`` is (count − 1) / span of the
-    log times, the intervals per second, None below two messages), ``nodes`` (node → messages,
+    log times, the intervals per second, None below two messages), ``node_rates`` (node → the
+    same rate over all the node's messages), ``damaged`` (:attr:`Recording.skipped`: records
+    skipped as unreadable), ``nodes`` (node → messages,
     each message counted for the node it names in its ``node`` field, else for the topic's node:
     the node segment of its key, or for the leader's and the evaluator's own keys the one node of
     that role the status messages name), ``gaps`` (topic → {max_gap_s, and for tick streams
@@ -323,6 +379,7 @@ def analyze(path: str | Path | Recording, out_dir: str | Path | None = None,
     rec = path if isinstance(path, Recording) else read_recording(path)
     topics: dict[str, Any] = {}
     nodes: Counter = Counter()
+    node_times: dict[str, list[int]] = defaultdict(list)
     gaps: dict[str, Any] = {}
     runs: set[str] = set()
     gamma: list[dict[str, Any]] = []
@@ -334,10 +391,8 @@ def analyze(path: str | Path | Recording, out_dir: str | Path | None = None,
     for name, td in sorted(rec.topics.items()):
         times = [t for t, _ in td.messages]
         n = len(times)
-        span = (times[-1] - times[0]) / 1e9 if n >= 2 else 0.0
         node = _resolve_node(td.node, by_role)
-        topics[name] = {"count": n, "rate_hz": ((n - 1) / span if span > 0 else None), "node": node,
-                        "schema": td.schema}
+        topics[name] = {"count": n, "rate_hz": _rate(times), "node": node, "schema": td.schema}
         if n:
             t_min = times[0] if t_min is None else min(t_min, times[0])
             t_max = times[-1] if t_max is None else max(t_max, times[-1])
@@ -346,9 +401,11 @@ def analyze(path: str | Path | Recording, out_dir: str | Path | None = None,
             runs.add(parts[1])
         runs.update(m["run"] for _, m in td.messages if isinstance(m.get("run"), str))
         if node is not None:  # each message by the node it names, if it names one
-            for _, m in td.messages:
+            for t, m in td.messages:
                 sender = m.get("node")
-                nodes[sender if isinstance(sender, str) and sender else node] += 1
+                who = sender if isinstance(sender, str) and sender else node
+                nodes[who] += 1
+                node_times[who].append(t)
         g: dict[str, Any] = {"max_gap_s": _max_gap(times)}
         # tick streams (the clock's ticks mark episode phases, not a stream)
         if n and td.schema != "clock" and all(_is_tick(m) for _, m in td.messages):
@@ -361,8 +418,9 @@ def analyze(path: str | Path | Recording, out_dir: str | Path | None = None,
     result: dict[str, Any] = {
         "path": str(rec.path), "truncated": rec.truncated, "error": rec.error, "runs": sorted(runs),
         "messages": rec.message_count, "duration_s": ((t_max - t_min) / 1e9 if t_min is not None else 0.0),
-        "gamma": gamma, "topics": topics, "nodes": dict(sorted(nodes.items())), "gaps": gaps,
-        "liveliness": liveliness, "links": link_table(rec),
+        "gamma": gamma, "topics": topics, "nodes": dict(sorted(nodes.items())),
+        "node_rates": {who: _rate(node_times[who]) for who in sorted(nodes)}, "gaps": gaps,
+        "liveliness": liveliness, "links": link_table(rec), "damaged": rec.skipped,
     }
     if out_dir is not None:
         result["plots"] = write_plots(rec, Path(out_dir), gamma, episode)
@@ -481,6 +539,9 @@ def format_report(result: dict[str, Any]) -> str:
              f"{result['duration_s']:.2f} s, runs {', '.join(result['runs']) or '-'}"]
     if result["truncated"]:
         lines.append(f"TRUNCATED (no footer; read up to the last complete chunk): {result.get('error') or ''}".rstrip())
+    for d in result.get("damaged") or []:
+        lines.append(f"DAMAGED: the {d['bytes']}-byte record at byte {d['offset']} is unreadable ({d['error']}); "
+                     "it was skipped and its messages are missing, the rest of the file was read")
     lines.append("")
     w = max([len(t) for t in result["topics"]] + [5])
     lines.append(f"{'topic':<{w}}  {'schema':<14} {'node':<14} {'count':>7} {'rate Hz':>9} {'max gap s':>9} "
@@ -499,7 +560,9 @@ def format_report(result: dict[str, Any]) -> str:
         if g.get("duplicates") or g.get("out_of_order"):
             lines.append(f"  {t}: {g['duplicates']} duplicate and {g['out_of_order']} out-of-order ticks")
     lines.append("")
-    lines.append("messages per node: " + (", ".join(f"{k} {v}" for k, v in result["nodes"].items()) or "-"))
+    rates = result.get("node_rates") or {}
+    lines.append("messages per node: " + (", ".join(f"{k} {v} ({_fmt(rates.get(k), '.1f')} Hz)"
+                                                   for k, v in result["nodes"].items()) or "-"))
     lines += _format_links(result.get("links") or [], result["runs"])
     if result["gamma"]:
         lines.append("")

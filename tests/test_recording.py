@@ -314,11 +314,48 @@ def test_truncation_at_every_kind_of_place(tmp_path):
         res = analyze(cut)  # never raises on a cut file
         assert res["truncated"] is True and res["messages"] == rec_t.message_count
         assert "TRUNCATED" in format_report(res)
+        # one way of saying where the file ends, whatever the reader tripped on
+        assert rec_t.error.startswith(f"the file ends at byte {n}") or (n == 8 and "only the 8-byte MCAP magic"
+                                                                        in rec_t.error), (n, rec_t.error)
+        assert "error" not in rec_t.error and not rec_t.skipped, (n, rec_t.error)
     res = analyze(path)
     assert res["gaps"][K.leader_state]["missing_ticks"] == 0
     assert res["gaps"][K.follower_state("f1")]["missing_ticks"] == 99 * 2  # ticks 0, 3, ..., 297
     with pytest.raises(ValueError):
         read_recording(_cut(Path(recmod.__file__), tmp_path / "not.mcap", 100))
+
+
+def test_a_damaged_chunk_is_skipped_and_the_rest_of_the_file_is_read(tmp_path):
+    """Bytes flipped inside a chunk (its CRC fails): that chunk's messages are missing, said so;
+    every other chunk, and the footer, are read."""
+    path = tmp_path / "many.mcap"
+    rec = recmod.Recorder(RUN, path, None, chunk_size=2048, flush_interval=None)
+    rec.start()
+    for i in range(300):
+        rec.feed(K.leader_state, encode("leader_state", RUN, **leader_fields(i)), T0 + i * 1_000_000)
+    rec.stop()
+    full = read_recording(path)
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    bad = chunks[len(chunks) // 2]
+    data = bytearray(path.read_bytes())
+    at = bad.chunk_start_offset + bad.chunk_length - 40  # inside the chunk's records, past its header
+    data[at] ^= 0xFF
+    data[at + 1] ^= 0xFF
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    got = read_recording(damaged)
+    assert not got.truncated and got.error is None
+    assert [(d["offset"], d["bytes"]) for d in got.skipped] == [(bad.chunk_start_offset, bad.chunk_length)]
+    lost = [m for m in full.topics[K.leader_state].messages
+            if bad.message_start_time <= m[0] <= bad.message_end_time]
+    assert lost and got.topics[K.leader_state].messages == [m for m in full.topics[K.leader_state].messages
+                                                            if m not in lost]
+    res = analyze(damaged)
+    assert res["damaged"] == got.skipped and res["messages"] == full.message_count - len(lost)
+    report = format_report(res)
+    assert f"DAMAGED: the {bad.chunk_length}-byte record at byte {bad.chunk_start_offset}" in report
+    assert "TRUNCATED" not in report
 
 
 def test_cli_stops_on_sigterm_and_prints_summary(tmp_path):
@@ -522,6 +559,10 @@ def test_rates_are_intervals_per_second_and_nodes_are_who_sent(tmp_path):
     assert res["topics"][K.leader_state]["rate_hz"] == pytest.approx(10.0)
     assert res["nodes"] == {"leader-4242": 11 + 1 + 1, "evaluator-77": 1 + 1}
     assert res["topics"][K.leader_state]["node"] == "leader-4242" and res["topics"][K.gamma]["node"] == "evaluator-77"
+    # per node: its 13 messages span 0 .. 3.000000001 s, 12 intervals; the evaluator's 2 span 1 s
+    assert res["node_rates"]["leader-4242"] == pytest.approx(12 / 3.000000001)
+    assert res["node_rates"]["evaluator-77"] == pytest.approx(1.0)
+    assert "leader-4242 13 (4.0 Hz)" in format_report(res)
 
 
 def test_short_and_foreign_files(tmp_path):
