@@ -50,8 +50,8 @@ def add_common(p: argparse.ArgumentParser, role: str) -> None:
                         "given as well; env FLOCK_ZENOH_CONFIG.")
     p.add_argument("--wire", choices=WIRES, default=None,
                    help="Encoding of the tick's messages (leader_state, follower_state, transition, ack): the "
-                        "documented binary layout (default) or JSON; every node reads both (shared/messages.py); "
-                        "env FLOCK_WIRE.")
+                        "documented binary layout (default) or JSON; every node reads both (docs/emulator.md, "
+                        "shared/binary.py); env FLOCK_WIRE.")
     p.add_argument("--faults", default=None,
                    help="Faults injected where this node receives (TOML file or inline TOML, see shared/faults.py; "
                         "default: env FLOCK_FAULTS). The recorder is never faulted.")
@@ -75,9 +75,22 @@ def wire_of(flag: str | None, env: dict[str, str] | None = None) -> str:
     return wire
 
 
+def seed_arg(text: str) -> int:
+    """An argparse type: a seed, an integer in 0..SEED_MAX."""
+    from swarm.params import SEED_MAX
+
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if not 0 <= v <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"must be in 0..{SEED_MAX}, got {v}")
+    return v
+
+
 def add_model_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default="M1", help="Model preset: M1 or M2.")
-    p.add_argument("--seed", type=int, default=0, help="Seed of the run (same as `swarm train --seed`).")
+    p.add_argument("--seed", type=seed_arg, default=0, help="Seed of the run (same as `swarm train --seed`).")
     p.add_argument("--steps", type=int, default=30, help="Steps per episode (T_sim).")
     p.add_argument("--episodes", type=int, default=20, help="Episodes of the run.")
 

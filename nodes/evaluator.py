@@ -43,7 +43,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         raise ValueError(f"--settle-timeout must be >= 0, got {args.settle_timeout}")
     model = model_by_name(args.model)
     node = Node(args, "evaluator")
-    table = attach_table(args.table, args.run, 30.0, writer=False)
+    table = attach_table(args.table, args.run, 30.0, writer=False, node=node)
     ev = Evaluator.build(model, evalset=make_evalset(n=args.trajectories))
     base = None
     if args.baseline:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import threading
 import time
 
@@ -38,7 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="What to believe about the leader when its newest broadcast is old.")
 
 
-def attach_table(name: str, run: str, timeout: float, writer: bool = True):
+def attach_table(name: str, run: str, timeout: float, writer: bool = True, node: Node | None = None):
+    """Attach to the shared table ``name``, waiting up to ``timeout`` s for it to appear. A node
+    stopped meanwhile (Ctrl-C, SIGTERM) closes and exits at once, with status 130."""
     from shared.qtable import SharedQTable
 
     t_end = time.time() + timeout
@@ -46,6 +49,10 @@ def attach_table(name: str, run: str, timeout: float, writer: bool = True):
         try:
             return SharedQTable.attach(name, run_id=run, writer=writer)
         except FileNotFoundError:
+            if node is not None and node.stop.is_set():
+                print(f"[{node.name}] stopped while waiting for the shared Q-table {name!r}", file=sys.stderr)
+                node.close()
+                raise SystemExit(130) from None
             if time.time() > t_end:
                 raise SystemExit(f"shared Q-table {name!r} did not appear within {timeout:g} s") from None
             time.sleep(0.1)
@@ -67,11 +74,13 @@ def _wrap(a: float) -> float:
 def run_from_args(args: argparse.Namespace) -> int:
     if args.count < 1 or args.first_id < 0:
         raise SystemExit("--count must be >= 1 and --first-id >= 0")
+    if not (math.isfinite(args.attach_timeout) and args.attach_timeout >= 0):
+        raise SystemExit("--attach-timeout must be a finite number of seconds >= 0")
     model = model_by_name(args.model)
     cfg = LearnerConfig(algorithm="q", alpha=args.alpha, epsilon=args.epsilon, followers=args.count,
                         episodes=args.episodes, steps=args.steps, seed=args.seed)
     node = Node(args, "follower")  # checks --faults before anything starts
-    table = attach_table(args.table, args.run, args.attach_timeout)
+    table = attach_table(args.table, args.run, args.attach_timeout, node=node)
     tr = Trainer(model, cfg, q=table.q)
     batch = FollowerBatch(tr, np.arange(args.first_id, args.first_id + args.count), table.flat)
     from swarm.staleness import believe, nominal_rows

@@ -104,7 +104,7 @@ def run_from_args(args: argparse.Namespace) -> int:
                         planner_agents=args.agents, planner_budget=args.budget, model_kind=args.model_kind,
                         episodes=args.episodes, steps=args.steps, seed=args.seed)
     node = Node(args, "planner")
-    table = attach_table(args.table, args.run, 30.0)
+    table = attach_table(args.table, args.run, 30.0, node=node)
     tr = Trainer(model, cfg, q=table.q)
     for key in (node.keys.leader_transition, node.keys.follower_transitions):
         node.subscribe(key, "transition")

@@ -12,6 +12,10 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
+SEED_MAX = 2 ** 32 - 1
+"""The largest seed of a run: the kernels key their random streams by seed × 8 + role in 64-bit
+integers (``swarm.rng``), and every command and node refuses a larger one up front."""
+
 
 def _check(cond: bool, msg: str) -> None:
     if not cond:

@@ -18,7 +18,7 @@ import numpy as np
 
 from .episode import SECTORS, follower_episodes, leader_episode, learn_model
 from .grid import N_ACT, N_Q, N_ROLL, Q_SHAPE
-from .params import Cost, Model
+from .params import SEED_MAX, Cost, Model
 from .peng import ALPHA_STATIC, ALPHA_VARIABLE
 from .rng import key_of
 from .roll import RollBank, build_bank
@@ -104,6 +104,8 @@ class LearnerConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise ValueError(f"{name} must be an int >= 0, got {v!r}")
+        if self.seed > SEED_MAX:
+            raise ValueError(f"seed must be at most {SEED_MAX}, got {self.seed}")
         if not (isinstance(self.steps, int) and self.steps >= 1):
             raise ValueError("steps must be an int >= 1")
         if not (isinstance(self.planner_chunk, int) and self.planner_chunk >= 1):

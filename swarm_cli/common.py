@@ -2,14 +2,27 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import click
 
 from shared import strict_json
-from swarm.params import Cost, Model, model_by_name
+from swarm.params import SEED_MAX, Cost, Model, model_by_name
 
 MODEL_HELP = "Model preset: M1 (Experiment I) or M2 (Experiment II, disturbed followers)."
+
+
+class FiniteRange(click.FloatRange):
+    """click.FloatRange that also refuses NaN and ±inf (NaN passes every comparison FloatRange makes)."""
+
+    name = "finite float range"
+
+    def convert(self, value, param, ctx):
+        rv = click.FLOAT.convert(value, param, ctx)
+        if not math.isfinite(rv):
+            self.fail(f"{value!r} is not a finite number.", param, ctx)
+        return super().convert(rv, param, ctx)
 
 
 def emit_json(obj: dict[str, Any]) -> None:
@@ -32,7 +45,7 @@ def eval_options(f):
     opts = [
         click.option("--substeps", type=click.IntRange(1, 1000), default=None,
                      help="Integration sub-steps per 1-s step (default: the model's, 10)."),
-        click.option("--eval-seed", type=click.IntRange(0), default=None,
+        click.option("--eval-seed", type=click.IntRange(0, SEED_MAX), default=None,
                      help="Seed of the controlled evaluation set (default: the project's fixed set)."),
         click.option("--trajectories", type=click.IntRange(2), default=1000, show_default=True,
                      help="Trajectories in the evaluation set."),

@@ -16,7 +16,18 @@ import numpy as np
 
 from swarm.params import Cost, Model
 
-from .common import MODEL_HELP, _fail, build_model, emit_json, eval_options, evalset_meta, make_evaluator, progress
+from .common import (
+    MODEL_HELP,
+    SEED_MAX,
+    FiniteRange,
+    _fail,
+    build_model,
+    emit_json,
+    eval_options,
+    evalset_meta,
+    make_evaluator,
+    progress,
+)
 from .storage import PolicyFileError, load_policies, load_policy, read_meta, save_policies
 
 
@@ -37,8 +48,9 @@ def main() -> None:
               help="N: compute F_DP(n) for n = 1..N.")
 @click.option("--samples", "-S", type=click.IntRange(1, 100_000), default=30, show_default=True,
               help="S: sampled successor states per (state, action).")
-@click.option("--seed", type=click.IntRange(0), default=0, show_default=True, help="Seed of the successor samples.")
-@click.option("--gamma", type=click.FloatRange(0, 1, min_open=True), default=1.0, show_default=True,
+@click.option("--seed", type=click.IntRange(0, SEED_MAX), default=0, show_default=True,
+              help="Seed of the successor samples.")
+@click.option("--gamma", type=FiniteRange(0, 1, min_open=True), default=1.0, show_default=True,
               help="Discount of the backups (1 = undiscounted, the thesis's reading).")
 @click.option("--eval-model", "eval_models", multiple=True,
               help="Also fly every F_DP(n) in this model (repeatable), e.g. M2 for Table 4.7.")
@@ -172,7 +184,7 @@ def evaluate(policy, model_name, substeps, eval_seed, trajectories, steps, start
 @click.argument("policies", nargs=-1, required=True)
 @click.option("--baseline", required=True, help="Policy every other is tested against, e.g. qdp_M1.npz:6.")
 @click.option("--model", "model_name", default="M1", show_default=True, help=MODEL_HELP)
-@click.option("--confidence", type=click.FloatRange(0.5, 1, max_open=True), default=0.999, show_default=True,
+@click.option("--confidence", type=FiniteRange(0.5, 1, max_open=True), default=0.999, show_default=True,
               help="Confidence level of the intervals (the thesis: 99.9%).")
 @click.option("--markdown", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the tables as Markdown.")
@@ -234,15 +246,15 @@ def compare(policies, baseline, model_name, confidence, markdown, csv_path, subs
               help="On-line followers (default: 50,000 for q, 5 for dyna).")
 @click.option("--planner-agents", type=click.IntRange(0), default=50_000, show_default=True,
               help="Simulated followers in the planner per episode (dyna).")
-@click.option("--planner-budget", type=click.FloatRange(0, min_open=True), default=25.0, show_default=True,
+@click.option("--planner-budget", type=FiniteRange(0, min_open=True), default=25.0, show_default=True,
               help="Wall-clock budget of the planner per episode, in seconds (dyna).")
 @click.option("--model-kind", type=click.Choice(["mean", "samples"]), default="mean", show_default=True,
               help="Internal model: the (3.22) mean, or the most recent samples (future work 2).")
 @click.option("--episodes", type=click.IntRange(1), default=1000, show_default=True, help="Episodes of 30 steps.")
-@click.option("--epsilon", type=click.FloatRange(0, 1), default=0.1, show_default=True, help="ε of ε-greedy.")
+@click.option("--epsilon", type=FiniteRange(0, 1), default=0.1, show_default=True, help="ε of ε-greedy.")
 @click.option("--alpha-params", default="120,3,0.005", show_default=True, metavar="RHO,P,FLOOR",
               help="ϱ, p and ς of the variable α (3.18): α = max(min(1, (|δ|/ϱ)^p), ς).")
-@click.option("--seed", type=click.IntRange(0), default=0, show_default=True, help="Seed of the run.")
+@click.option("--seed", type=click.IntRange(0, SEED_MAX), default=0, show_default=True, help="Seed of the run.")
 @click.option("--train-start", default="grid", show_default=True,
               help="The training followers' start distribution: grid (uniform over X²), annulus, or disc:R. "
                    "--start sets the evaluation set's, independently.")
@@ -343,7 +355,7 @@ def train(algorithm, alpha, model_name, followers, planner_agents, planner_budge
                    "minute (exp1 28 s, exp2 40 s here).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("results"),
               show_default=True, help="Results folder (runs, tables, figures); finished runs are reused.")
-@click.option("--seed", type=click.IntRange(0), default=0, show_default=True, help="Seed of every learner.")
+@click.option("--seed", type=click.IntRange(0, SEED_MAX), default=0, show_default=True, help="Seed of every learner.")
 @click.option("--episodes", type=click.IntRange(1), default=None, help="Override the episodes per learner.")
 @click.option("--stride", type=click.IntRange(1), default=None,
               help="Measure Γ_Ave every STRIDE episodes (default: 1 at full scale, as the thesis; 2 with --quick).")

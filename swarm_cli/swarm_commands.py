@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 from pathlib import Path
 
 import click
 
-from .common import MODEL_HELP, build_model, emit_json, progress
+from .common import MODEL_HELP, SEED_MAX, FiniteRange, build_model, emit_json, progress
 from .storage import PolicyFileError, load_policy
 
 ROLES = ("leader", "follower", "planner", "evaluator", "recorder", "router")
@@ -22,7 +23,6 @@ ROLES = ("leader", "follower", "planner", "evaluator", "recorder", "router")
 def node(ctx, role, node_args):
     """Run one node of a swarm (one per terminal): leader, follower, planner, evaluator,
     recorder or router. `swarm node ROLE --help` lists the node's own options."""
-    import argparse
     import importlib
 
     if role in (None, "-h", "--help"):  # the options after ROLE are the node's own: --help is handled here
@@ -30,20 +30,36 @@ def node(ctx, role, node_args):
         click.echo(f"\nRoles: {', '.join(ROLES)}.")
         ctx.exit(0 if role else 2)
 
+    import zenoh
+
     mod = importlib.import_module(f"nodes.{role}")
-    parser = argparse.ArgumentParser(prog=f"swarm node {role}", description=(mod.__doc__ or "").strip())
+    parser = argparse.ArgumentParser(prog=f"swarm node {role}", description=(mod.__doc__ or "").strip(),
+                                     formatter_class=_NodeHelp)
     mod.add_arguments(parser)
     args = parser.parse_args(list(node_args))
     try:
         code = mod.run_from_args(args)
-    except (ValueError, OSError) as exc:
-        # bad values (a run id, a budget, an unwritable path, ...) end with one clear line and
-        # exit status 2; FLOCK_DEBUG=1 shows the traceback
+    except (ValueError, OSError, zenoh.ZError) as exc:
+        # bad values (a run id, a budget, an unwritable path, an endpoint Zenoh refuses or finds
+        # taken, ...) end with one clear line and exit status 2; FLOCK_DEBUG=1 shows the traceback
         if os.environ.get("FLOCK_DEBUG"):
             raise
-        print(f"swarm node {role}: error: {exc}", file=sys.stderr)
+        what = f"Zenoh: {exc}" if isinstance(exc, zenoh.ZError) else str(exc)
+        print(f"swarm node {role}: error: {what}", file=sys.stderr)
         sys.exit(2)
     sys.exit(code)
+
+
+class _NodeHelp(argparse.RawDescriptionHelpFormatter):
+    """The node's docstring as written, and every option's default where it has one that its
+    help does not already give."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if (action.required or any(action.default is d for d in (None, False, argparse.SUPPRESS))
+                or "default" in text.lower() or not action.option_strings):
+            return text
+        return f"{text} (default: %(default)s)"
 
 
 @click.command()
@@ -51,11 +67,11 @@ def node(ctx, role, node_args):
 @click.option("--followers", type=click.IntRange(0), default=5, show_default=True, help="Follower processes.")
 @click.option("--count", type=click.IntRange(1), default=1, show_default=True, help="UAVs per follower process.")
 @click.option("--model", "model_name", default="M1", show_default=True, help=MODEL_HELP)
-@click.option("--seed", type=click.IntRange(0), default=0, show_default=True, help="Seed of the run.")
+@click.option("--seed", type=click.IntRange(0, SEED_MAX), default=0, show_default=True, help="Seed of the run.")
 @click.option("--alpha", default="var", show_default=True, help="Learning rate: a number in (0, 1] or 'var'.")
 @click.option("--planner-agents", type=click.IntRange(0), default=50_000, show_default=True,
               help="Simulated followers per planning pass; 0 runs no planner (Q-flocking).")
-@click.option("--planner-budget", type=click.FloatRange(0, min_open=True), default=25.0, show_default=True,
+@click.option("--planner-budget", type=FiniteRange(0, min_open=True), default=25.0, show_default=True,
               help="Wall-clock budget of one planning pass [s].")
 @click.option("--planner-mode", type=click.Choice(["episode", "continuous"]), default="episode", show_default=True,
               help="Plan after each on-line episode, or continuously, concurrently with on-line learning.")
@@ -64,7 +80,7 @@ def node(ctx, role, node_args):
                    "default the planner runs concurrently and may skip episodes when it falls behind.")
 @click.option("--clock", type=click.Choice(["lockstep", "realtime"]), default="lockstep", show_default=True,
               help="lockstep: as fast as the followers allow; realtime: one tick per second x --speed.")
-@click.option("--speed", type=click.FloatRange(0, min_open=True), default=1.0, show_default=True,
+@click.option("--speed", type=FiniteRange(0, min_open=True), default=1.0, show_default=True,
               help="Real-time speed factor.")
 @click.option("--stride", type=click.IntRange(1), default=1, show_default=True, help="Evaluate every STRIDE episodes.")
 @click.option("--baseline", default=None, help="Policy the final table is t-tested against, e.g. qdp_M1.npz:6.")
@@ -73,7 +89,7 @@ def node(ctx, role, node_args):
               show_default=True, help="Folder for the recording, logs and summary.")
 @click.option("--no-recorder", is_flag=True, help="Do not record the run.")
 @click.option("--no-evaluator", is_flag=True, help="Run no evaluator (no learning curve; for benchmarks).")
-@click.option("--deadline", type=click.FloatRange(0, min_open=True), default=2.0, show_default=True,
+@click.option("--deadline", type=FiniteRange(0, min_open=True), default=2.0, show_default=True,
               help="Lockstep: the longest a tick waits for the followers' acknowledgements [s].")
 @click.option("--faults", default=None,
               help="Fault configuration (TOML file or inline TOML; default: env FLOCK_FAULTS), given to every node "
@@ -85,8 +101,8 @@ def node(ctx, role, node_args):
               help="What followers believe about the leader when its newest broadcast is old.")
 @click.option("--wire", type=click.Choice(["binary", "json"]), default=None,
               help="Encoding of the tick's messages (leader_state, follower_state, transition, ack) between nodes: "
-                   "the documented binary layout (default) or JSON (shared/messages.py); env FLOCK_WIRE. The "
-                   "recording is JSON either way.")
+                   "the documented binary layout (default) or JSON (docs/emulator.md, shared/binary.py); env "
+                   "FLOCK_WIRE. The recording is JSON either way.")
 @click.option("--restart", type=click.IntRange(0), default=0, show_default=True,
               help="Restart a node that crashes (exits with an error) up to N times while the run lasts: the leader "
                    "with --resume, the recorder with --new-file, the others unchanged (docs/emulator.md).")
