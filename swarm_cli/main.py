@@ -31,7 +31,18 @@ from .common import (
 from .storage import PolicyFileError, load_policies, load_policy, read_meta, save_policies
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+class _Commands(click.Group):
+    """The command group; a request for more memory than the machine has ends with one clear line."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except MemoryError as exc:
+            raise click.ClickException(f"not enough memory for what was asked ({exc}); ask for fewer trajectories, "
+                                       "steps, followers or planner agents") from None
+
+
+@click.group(cls=_Commands, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
 @click.version_option(package_name="flocking-swarm")
 def main() -> None:
     """Reinforcement-learning flocking of fixed-wing UAVs.
@@ -78,9 +89,15 @@ def qdp(model_name, backups, samples, seed, gamma, eval_models, keep, output, fo
         keep_set = set(_parse_selection(keep, np.arange(1, backups + 1)))
     except ValueError as exc:
         raise click.BadParameter(str(exc)) from None
+    if not keep_set & set(range(1, backups + 1)):
+        raise click.BadParameter(f"{keep!r} selects none of F_DP(1..{backups})", param_hint="--keep")
     output = output or Path(f"qdp_{model.name}.npz")
-    if output.exists() and not force:
-        raise click.ClickException(f"{output} exists; pass --force to replace it")
+    from .training import check_writable
+
+    try:
+        check_writable(output, force)  # before the computing, not after it
+    except PolicyFileError as exc:
+        raise click.ClickException(str(exc)) from None
     eval_names = [model.name] + [m.upper() for m in eval_models if m.upper() != model.name]
 
     t0 = time.perf_counter()
@@ -96,6 +113,10 @@ def qdp(model_name, backups, samples, seed, gamma, eval_models, keep, output, fo
     curve: dict[str, list[dict[str, float]]] = {name: [] for name in eval_names}
     tables, labels = [], []
     interrupted = False
+    import signal
+
+    # Ctrl-C stops early even when the shell started this with SIGINT ignored (a background job of a script)
+    old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         for n, pol in vi.run():
             t1 = time.perf_counter()
@@ -113,6 +134,8 @@ def qdp(model_name, backups, samples, seed, gamma, eval_models, keep, output, fo
     except KeyboardInterrupt:
         interrupted = True
         progress("  interrupted: saving the policies computed so far")
+    finally:
+        signal.signal(signal.SIGINT, old_int)
     if not tables:
         raise click.ClickException("no policy to save (interrupted before the first one, or --keep empty)")
     meta = {"kind": "qdp", "name": f"F_DP[{model.name}]", "model": model.to_dict(), "qdp": cfg.to_dict(),
@@ -190,9 +213,10 @@ def evaluate(policy, model_name, substeps, eval_seed, trajectories, steps, start
               help="Also write the tables as Markdown.")
 @click.option("--csv", "csv_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the tables as CSV.")
+@click.option("--force", is_flag=True, help="Replace an existing --markdown or --csv file.")
 @eval_options
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary as the last line.")
-def compare(policies, baseline, model_name, confidence, markdown, csv_path, substeps, eval_seed, trajectories,
+def compare(policies, baseline, model_name, confidence, markdown, csv_path, force, substeps, eval_seed, trajectories,
             steps, start, as_json):
     """Compare POLICIES against --baseline with the thesis's t-tests (Tables 4.4/4.5).
 
@@ -202,10 +226,15 @@ def compare(policies, baseline, model_name, confidence, markdown, csv_path, subs
     """
     from evaluation.stats import format_csv, format_markdown, paired_rows, two_sample_rows
 
+    from .storage import atomic_write
+    from .training import check_writable
+
     model = build_model(model_name, substeps)
     try:
         base = load_policy(baseline)
         pols = [p for addr in policies for p in load_policies(addr)]
+        for path in filter(None, (markdown, csv_path)):
+            check_writable(path, force)  # before the flying, not after it
     except PolicyFileError as exc:
         _fail(exc)
     ev = make_evaluator(model, eval_seed, trajectories, steps, start)
@@ -224,12 +253,14 @@ def compare(policies, baseline, model_name, confidence, markdown, csv_path, subs
           f"### Paired t-tests against {base.name} ({model.name})\n\n{format_markdown(paired)}")
     click.echo()
     click.echo(md)
-    if markdown:
-        markdown.write_text(md)
-        progress(f"wrote {markdown}")
-    if csv_path:
-        csv_path.write_text(format_csv(two) + format_csv(paired).split("\n", 1)[1])
-        progress(f"wrote {csv_path}")
+    outputs = [(markdown, md), (csv_path, format_csv(two) + format_csv(paired).split("\n", 1)[1])]
+    for path, text in outputs:
+        if path:
+            try:
+                atomic_write(path, lambda tmp, text=text: tmp.write_text(text), force=force)
+            except (PolicyFileError, OSError) as exc:
+                _fail(exc)
+            progress(f"wrote {path}")
     if as_json:
         emit_json({"model": model.name, "baseline": base.name, "confidence": confidence,
                    "gamma": {k: {"gamma_ave": float(v.mean()), "sigma": float(v.std(ddof=1)), "n": int(v.size)}
@@ -512,7 +543,22 @@ def plot(figures, out_dir, model_name, qdp_file, policy_addr, traj, substeps, ev
         wanted.remove("qdp")
         progress("skipping Figure 4.5 (no --qdp file given)")
     model = build_model(model_name, substeps)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    qdp_meta = None
+    if "qdp" in wanted:  # checked before anything is drawn
+        try:
+            qdp_meta = read_meta(qdp_file)
+        except PolicyFileError as exc:
+            _fail(exc)
+        curves = qdp_meta.get("curve")
+        if qdp_meta.get("kind") != "qdp" or not isinstance(curves, dict) or not curves:
+            raise click.ClickException(f"{qdp_file} holds no Γ curve of F_DP(n) (not a file of `swarm qdp`)")
+    for parent in (out_dir, *out_dir.parents):
+        if parent.exists() and not parent.is_dir():
+            raise click.ClickException(f"cannot write into {out_dir}: {parent} is not a folder")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise click.ClickException(f"cannot make {out_dir}: {exc.strerror or exc}") from None
     written: list[Path] = []
     if "roll" in wanted:
         written += plots.roll_bank_figures(build_bank(model), out_dir)
@@ -542,15 +588,9 @@ def plot(figures, out_dir, model_name, qdp_file, policy_addr, traj, substeps, ev
             np.column_stack([lt.x[traj], lt.y[traj]]), {f"follower ({name})": tr[:, :2]},
             out_dir / "fig4_3_trajectory.png",
             title=f"Figure 4.3: trajectory {traj} in {model.name}, Υ = {ups:.2f}"))
-    if "qdp" in wanted:
-        try:
-            meta = read_meta(qdp_file)
-        except PolicyFileError as exc:
-            _fail(exc)
-        curves = meta.get("curve") or {}
-        if not curves:
-            raise click.ClickException(f"{qdp_file} holds no Γ curve")
-        for name, rows in curves.items():
+    if qdp_meta is not None:
+        meta = qdp_meta
+        for name, rows in meta["curve"].items():
             thesis = THESIS_TABLE_4_2 if name == "M1" and meta["model"]["name"] == "M1" else (
                 THESIS_TABLE_4_7 if name == "M2" else None)
             written.append(plots.qdp_curve_figure(
