@@ -51,11 +51,48 @@ LEARNING_CASES = (("lossless", None, "hold"), ("30% burst loss, hold", 0.3, "hol
 burst loss of the leader's broadcast (mean burst 5 ticks) with each staleness strategy."""
 
 
+def _learning_runs(out_dir, followers: int, episodes: int, stride: int, seed: int, groups: int, burst: float):
+    """(name, loss, strategy, settings, path) of every case of :data:`LEARNING_CASES`."""
+    from pathlib import Path
+
+    from swarm.trainer import LearnerConfig
+
+    cfg = LearnerConfig(algorithm="q", alpha="var", followers=followers, episodes=episodes, seed=seed)
+    out = []
+    for name, loss, strategy in LEARNING_CASES:
+        settings = {"learner": cfg.to_dict(), "loss": loss, "burst": burst, "strategy": strategy, "groups": groups,
+                    "stride": stride, "fault_seed": seed}
+        path = Path(out_dir) / "runs" / (name.replace("%", "").replace(",", "").replace(" ", "_") + ".npz")
+        out.append((name, loss, strategy, settings, path))
+    return cfg, out
+
+
+def learning_conflicts(out_dir, followers: int, episodes: int, stride: int, seed: int = 0, groups: int = 5,
+                       burst: float = 5.0) -> list[str]:
+    """The finished runs under ``out_dir/runs`` that were learned with other settings than these: a
+    run of :func:`learning_study` would replace them (it refuses to unless ``force``)."""
+    from swarm_cli.storage import PolicyFileError, read_meta
+
+    found = []
+    for _name, _loss, _strategy, settings, path in _learning_runs(out_dir, followers, episodes, stride, seed, groups,
+                                                                   burst)[1]:
+        if path.exists():
+            try:
+                differs = read_meta(path).get("settings") != settings
+            except PolicyFileError:
+                differs = True
+            if differs:
+                found.append(f"{path} was learned with other settings")
+    return found
+
+
 def learning_study(out_dir, followers: int, episodes: int, stride: int, seed: int = 0, groups: int = 5,
-                   burst: float = 5.0, say=None, should_stop=None) -> list[dict]:
+                   burst: float = 5.0, say=None, should_stop=None, force: bool = False) -> list[dict]:
     """Learn F_Q(var) in M1 in every case of :data:`LEARNING_CASES` (evaluation.lossy_learning), saving
     each run under ``out_dir/runs`` (reused when its settings match) and its curve; returns one row per
-    case with the final Γ_Ave, σ, the link's counts and the paired t-test against the lossless run."""
+    case with the final Γ_Ave, σ, the link's counts and the paired t-test against the lossless run. A
+    finished run learned with other settings is replaced only with ``force`` (else FileExistsError,
+    before anything is learned)."""
     from pathlib import Path
 
     import numpy as np
@@ -63,24 +100,23 @@ def learning_study(out_dir, followers: int, episodes: int, stride: int, seed: in
     from evaluation.gamma import Evaluator
     from evaluation.lossy_learning import burst_faults, train_lossy
     from swarm.params import M1
-    from swarm.trainer import LearnerConfig
     from swarm_cli.storage import load_q, save_q
 
     say = say or (lambda s: None)
     out = Path(out_dir)
+    conflicts = learning_conflicts(out_dir, followers, episodes, stride, seed, groups, burst)
+    if conflicts and not force:
+        raise FileExistsError("; ".join(conflicts) + ": use another --out, or --force to replace them")
     (out / "runs").mkdir(parents=True, exist_ok=True)
     ev = Evaluator.build(M1)
-    cfg = LearnerConfig(algorithm="q", alpha="var", followers=followers, episodes=episodes, seed=seed)
+    cfg, cases = _learning_runs(out_dir, followers, episodes, stride, seed, groups, burst)
     finals, rows = {}, []
-    for name, loss, strategy in LEARNING_CASES:
-        settings = {"learner": cfg.to_dict(), "loss": loss, "burst": burst, "strategy": strategy, "groups": groups,
-                    "stride": stride, "fault_seed": seed}
-        path = out / "runs" / (name.replace("%", "").replace(",", "").replace(" ", "_") + ".npz")
+    for name, loss, strategy, settings, path in cases:
         meta = None
         if path.exists():
             q, meta = load_q(path)
             if meta.get("settings") != settings:
-                say(f"[exp3] {name}: {path} has other settings; learning it again")
+                say(f"[exp3] {name}: {path} has other settings; learning it again (--force)")
                 meta = None
             else:
                 say(f"[exp3] {name}: reusing {path}")

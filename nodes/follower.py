@@ -73,9 +73,9 @@ def _wrap(a: float) -> float:
 
 def run_from_args(args: argparse.Namespace) -> int:
     if args.count < 1 or args.first_id < 0:
-        raise SystemExit("--count must be >= 1 and --first-id >= 0")
+        raise ValueError("--count must be >= 1 and --first-id >= 0")
     if not (math.isfinite(args.attach_timeout) and args.attach_timeout >= 0):
-        raise SystemExit("--attach-timeout must be a finite number of seconds >= 0")
+        raise ValueError("--attach-timeout must be a finite number of seconds >= 0")
     model = model_by_name(args.model)
     cfg = LearnerConfig(algorithm="q", alpha=args.alpha, epsilon=args.epsilon, followers=args.count,
                         episodes=args.episodes, steps=args.steps, seed=args.seed)

@@ -400,7 +400,7 @@ def train(algorithm, alpha, model_name, followers, planner_agents, planner_budge
                    "it such a folder is refused before anything runs.")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary as the last line.")
 def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, start, force, as_json):
-    """Reproduce the thesis's Experiment I (M1) or II (M2) end to end.
+    """Reproduce the thesis's Experiment I (M1) or II (M2) end to end, or run Experiment III.
 
     \b
     exp3: (in process, from exp1's results) F_DP(6) and F_Q(var) flown with the
@@ -453,8 +453,16 @@ def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, start
             raise click.ClickException(f"exp3 flies the policies of exp1 ({qdp_path}, {learned}); run "
                                        f"`swarm reproduce exp1{' --quick' if quick else ''} --out {out_dir}` first")
         losses, lats = ([0.0, 0.5], [0, 5]) if quick else ([0.0, 0.1, 0.2, 0.3, 0.5], [0, 1, 2, 5])
-        rows = run_grid(str(qdp_path), str(learned), losses, lats, seed, say=progress)
+        from evaluation.exp3 import learning_conflicts
+
         out = out_dir / "exp3"
+        followers, n_ep, every = (5_000, 40, 2) if quick else (50_000, 1000, 10)
+        conflicts = learning_conflicts(out, followers, episodes or n_ep, stride or every, seed)
+        if conflicts and not force:  # before anything runs: a quick and a full study never mix in one folder
+            raise click.ClickException("the results folder holds work made with other settings, which this run "
+                                       "would replace: " + "; ".join(conflicts) + ". Use another --out, or --force "
+                                       "to replace them.")
+        rows = run_grid(str(qdp_path), str(learned), losses, lats, seed, say=progress)
         (out / "tables").mkdir(parents=True, exist_ok=True)
         md = markdown(rows)
         (out / "tables" / "exp3_lossy_links.md").write_text(md)
@@ -470,11 +478,10 @@ def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, start
         (out / "figures").mkdir(exist_ok=True)
         grid_figure(rows, out / "figures" / "exp3_lossy_links.png")
 
-        followers, n_ep, every = (5_000, 40, 2) if quick else (50_000, 1000, 10)
         with StopFlag() as stop:
             try:
                 learning = learning_study(out, followers, episodes or n_ep, stride or every, seed, say=progress,
-                                          should_stop=lambda: stop.stop)
+                                          should_stop=lambda: stop.stop, force=force)
             except KeyboardInterrupt as exc:
                 progress(f"interrupted: {exc}; the finished runs are kept in {out / 'runs'}")
                 sys.exit(130)

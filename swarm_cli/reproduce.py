@@ -201,7 +201,6 @@ def reproduce(exp: str, out_root: Path, quick: bool, seed: int, progress: Callab
     if stride:
         scale = dataclasses.replace(scale, stride=stride)
     out = out_root / exp
-    out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     model = M1 if exp == "exp1" else M2
     if exp == "exp2":  # check the prerequisite before any work
@@ -218,6 +217,7 @@ def reproduce(exp: str, out_root: Path, quick: bool, seed: int, progress: Callab
                               "replace:\n  " + "\n  ".join(found) + "\nuse another --out"
                               + ("" if any("Experiment II starts from" in f for f in found) else
                                  ", or --force to replace them"))
+    out.mkdir(parents=True, exist_ok=True)  # only once the run is sure to go ahead
     ev = evaluator_for(model)
 
     # 1. QDP in M1, flown in M1 and M2 (shared by both experiments)

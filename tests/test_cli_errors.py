@@ -25,11 +25,25 @@ import pytest
     (["node", "follower", "--run", "r1", "--table", "t", "--wire", "pickle"], "invalid choice: 'pickle'"),
     (["node", "evaluator", "--run", "r1", "--table", "t", "--stride", "0"], "--stride must be >= 1"),
     (["node", "evaluator", "--run", "r1", "--table", "t", "--trajectories", "1"], "--trajectories must be >= 2"),
+    # NaN and inf pass every comparison click's FloatRange makes: refused before anything starts
+    (["up", "--deadline", "nan"], "'nan' is not a finite number"),
+    (["up", "--clock", "realtime", "--speed", "inf"], "'inf' is not a finite number"),
+    (["up", "--planner-budget", "nan"], "'nan' is not a finite number"),
+    (["compare", "x.npz", "--baseline", "y.npz", "--confidence", "nan"], "'nan' is not a finite number"),
+    # seeds beyond what the kernels' 64-bit stream keys hold
+    (["train", "--seed", str(2 ** 61)], "is not in the range 0<=x<=4294967295"),
+    (["up", "--seed", str(2 ** 64)], "is not in the range 0<=x<=4294967295"),
+    (["node", "leader", "--run", "r1", "--seed", str(2 ** 40)], "must be in 0..4294967295"),
+    (["node", "follower", "--run", "r1", "--table", "t", "--attach-timeout", "nan"], "--attach-timeout must be"),
+    # what Zenoh refuses is one line too
+    (["node", "router", "--listen", "foo/bar"], "Zenoh: "),
 ])
-def test_bad_values_get_a_clear_error(args, words):
-    r = subprocess.run([sys.executable, "-m", "swarm_cli.main", *args], capture_output=True, text=True, timeout=120)
+def test_bad_values_get_a_clear_error(args, words, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "swarm_cli.main", *args], capture_output=True, text=True, timeout=120,
+                       cwd=tmp_path)
     assert r.returncode == 2, r.stderr
     assert words in r.stderr and "Traceback" not in r.stderr
+    assert list(tmp_path.iterdir()) == []  # nothing started, nothing written
 
 
 def test_train_keeps_the_variable_alpha_parameters_and_the_two_start_distributions_it_was_given(tmp_path):
@@ -190,3 +204,72 @@ def test_swarm_node_help_lists_the_roles_and_each_roles_help_its_options():
     r = subprocess.run([sys.executable, "-m", "swarm_cli.main", "node", "router", "--help"], capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 0 and "--listen" in r.stdout and "--run" not in r.stdout
+
+
+def _policy(tmp_path):
+    import numpy as np
+
+    from swarm.grid import STATE_SHAPE
+    from swarm_cli.storage import save_policies
+
+    return save_policies(tmp_path / "p.npz", [np.ones(STATE_SHAPE, np.uint8)] * 2, [1, 2], {"kind": "qdp"})
+
+
+def test_outputs_are_checked_before_the_work_and_never_replaced_without_force(tmp_path):
+    """qdp, compare and plot refuse an output they could not write before computing anything, and
+    compare replaces an existing table only with --force."""
+    pol = _policy(tmp_path)
+    (tmp_path / "afile").write_text("")
+    swarm = [sys.executable, "-m", "swarm_cli.main"]
+    for args in (["qdp", "--backups", "1", "--samples", "1", "-o", str(tmp_path / "afile" / "q.npz")],
+                 ["compare", f"{pol}:1", "--baseline", f"{pol}:2", "--csv", str(tmp_path / "afile" / "t.csv")],
+                 ["plot", "cost", "--out", str(tmp_path / "afile" / "figs")]):
+        r = subprocess.run([*swarm, *args], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 1 and "is not a folder" in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+        assert "sampling successors" not in r.stderr and "Γ_Ave" not in r.stdout, args  # nothing computed
+    r = subprocess.run([*swarm, "qdp", "--backups", "2", "--keep", "5", "-o", str(tmp_path / "q.npz")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "selects none of F_DP(1..2)" in r.stderr
+    md = tmp_path / "t.md"
+    md.write_text("PRECIOUS\n")
+    base = [*swarm, "compare", f"{pol}:1", "--baseline", f"{pol}:2", "--trajectories", "5", "--steps", "5",
+            "--markdown", str(md)]
+    r = subprocess.run(base, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "exists; pass --force" in r.stderr and md.read_text() == "PRECIOUS\n"
+    r = subprocess.run([*base, "--force"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and md.read_text().startswith("### Two-sample t-tests"), r.stderr
+    r = subprocess.run([*swarm, "plot", "qdp", "--qdp", str(tmp_path / "afile"), "--out", str(tmp_path / "f")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "Traceback" not in r.stderr and not (tmp_path / "f").exists(), r.stderr
+
+
+def test_a_request_for_more_memory_than_there_is_is_one_clear_line(tmp_path):
+    pol = _policy(tmp_path)
+    r = subprocess.run([sys.executable, "-m", "swarm_cli.main", "evaluate", f"{pol}:1", "--trajectories",
+                        str(10 ** 12)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "not enough memory" in r.stderr and "Traceback" not in r.stderr, r.stderr[-2000:]
+
+
+def test_a_node_waiting_for_its_table_stops_on_sigterm(tmp_path):
+    import os
+    import signal
+    import time
+
+    p = subprocess.Popen([sys.executable, "-m", "swarm_cli.main", "node", "follower", "--run", f"w{os.getpid()}",
+                          "--table", f"flocking-w{os.getpid()}", "--attach-timeout", "60"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)  # past the node's start: it is polling for the table
+    t0 = time.monotonic()
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=30)
+    assert time.monotonic() - t0 < 10, "the node waited on for its table"
+    assert p.returncode == 130 and "stopped while waiting for the shared Q-table" in err, err[-2000:]
+
+
+def test_node_help_gives_the_defaults():
+    r = subprocess.run([sys.executable, "-m", "swarm_cli.main", "node", "follower", "--help"], capture_output=True,
+                       text=True, timeout=60)
+    text = " ".join(r.stdout.split())
+    assert r.returncode == 0
+    for words in ("(default: 0.1)", "(default: var)", "(default: 30.0)", "(default: M1)", "(default: 0)"):
+        assert words in text, words

@@ -130,8 +130,8 @@ def test_finished_work_made_with_other_settings_is_never_replaced_silently(tmp_p
 
 
 def test_table_cells_say_nan_for_an_undefined_statistic():
-    """A policy that flies exactly as the benchmark has an undefined paired t: the table says NaN,
-    not Inf (which would read as infinitely significant)."""
+    """A NaN cell says NaN, not Inf (which would read as infinitely significant). A policy that
+    flies exactly as the benchmark (its paired t is 0/0) gets t = 0, p = 1 (evaluation.stats)."""
     import numpy as np
 
     from evaluation.stats import paired_rows
@@ -139,5 +139,31 @@ def test_table_cells_say_nan_for_an_undefined_statistic():
 
     y = np.linspace(1.0, 9.0, 50)
     p1, _ = paired_rows("F", y, y.copy())
-    assert [_fmt(p1.t), _fmt(p1.p)] == ["NaN", "NaN"]
+    assert [_fmt(p1.t), _fmt(p1.p)] == ["0.000", "1.000"]
+    assert _fmt(float("nan")) == "NaN"
     assert [_fmt(float("inf")), _fmt(float("-inf")), _fmt(1e-5), _fmt(2.0)] == ["Inf", "-Inf", "1.000E-05", "2.000"]
+
+
+def test_exp3_refuses_to_replace_runs_learned_with_other_settings(tmp_path):
+    """A full Experiment III pointed at a folder of quick runs (or the other way round) would mix two
+    studies in one folder: it names the runs it would replace and stops before learning anything."""
+    import json
+
+    import numpy as np
+
+    from evaluation.exp3 import LEARNING_CASES, _learning_runs, learning_conflicts, learning_study
+
+    _, cases = _learning_runs(tmp_path, 5_000, 40, 2, 0, 5, 5.0)
+    (tmp_path / "runs").mkdir()
+    name, _, _, settings, path = cases[0]
+    with open(path, "wb") as fh:  # a finished quick run: same case, 40 episodes
+        np.savez(fh, q=np.zeros(1, np.float32),
+                 meta=np.array(json.dumps({"format": "flocking-policy", "version": 1, "kind": "learned",
+                                           "settings": settings})))
+    before = path.read_bytes()
+    assert learning_conflicts(tmp_path, 5_000, 40, 2, 0) == []  # the same settings: reused, no conflict
+    found = learning_conflicts(tmp_path, 50_000, 1000, 10, 0)  # the full study's settings
+    assert found == [f"{path} was learned with other settings"] and len(LEARNING_CASES) == 3
+    with pytest.raises(FileExistsError, match="--force"):
+        learning_study(tmp_path, 50_000, 1000, 10, 0)
+    assert path.read_bytes() == before and sorted(p.name for p in (tmp_path / "runs").iterdir()) == [path.name]
