@@ -108,6 +108,9 @@ def read_recording(path: str | Path) -> Recording:
                 raise ValueError(f"{path} is not an MCAP file")
             return Recording(path, topics, True, "the file is empty" if not head else
                              f"the file ends at byte {len(head)}, inside the MCAP magic", 0)
+        # a file that ends with the magic has its end (a footer before it): what fails inside it is
+        # damage, and its summary, if readable, says where the chunks after the damage start
+        complete, chunk_starts = _file_end(f, size)
         f.seek(0)
         # Sequential reading needs no summary; validate_crcs checks each chunk's CRC, and a
         # chunk is yielded only once it is complete, so a cut chunk is dropped whole. No record
@@ -155,32 +158,53 @@ def read_recording(path: str | Path) -> Recording:
                 if truncated:
                     error = f"the file ends at byte {size} without a footer"
                 break
-            except (EndOfFile, struct.error, EOFError, RecordLengthLimitExceeded) as exc:
-                # a short read, or a record longer than the file: the file ends inside a record (a
-                # length beyond the end is a cut as far as anything can tell)
-                if f.tell() < size and not isinstance(exc, RecordLengthLimitExceeded):
-                    error = _unreadable(last_good, size, exc)  # a short read before the end: damage
-                else:
-                    error = _cut(last_good, size)
-                truncated = True
-                break
-            except Exception as exc:  # noqa: BLE001 - a bad CRC, a damaged compressed chunk, a bad record
+            except Exception as exc:  # noqa: BLE001 - a cut, a bad CRC, a damaged chunk or record frame
                 end = f.tell()
-                if end >= size:  # a record that runs to the end of a file without footer: cut inside it
-                    error = _cut(last_good, size)
-                elif end > last_good:
+                short = isinstance(exc, (EndOfFile, struct.error, EOFError, RecordLengthLimitExceeded))
+                if not short and last_good < end < size:
                     # the damaged record was read whole (its frame is sound): skip it, read on after it
                     skipped.append({"offset": last_good, "bytes": end - last_good, "error": _describe(exc)})
                     last_good = end
                     reader = StreamReader(f, skip_magic=True, validate_crcs=True, record_size_limit=size)
                     continue
-                else:
-                    error = _unreadable(last_good, size, exc)
+                if complete:  # the file has its end: damage, not a cut; read on from the next chunk, if any
+                    nxt = next((c for c in chunk_starts if c > last_good), None)
+                    skipped.append({"offset": last_good, "bytes": (nxt if nxt is not None else size) - last_good,
+                                    "error": _describe(exc)})
+                    if nxt is not None:
+                        f.seek(nxt)
+                        last_good = nxt
+                        reader = StreamReader(f, skip_magic=True, validate_crcs=True, record_size_limit=size)
+                        continue
+                    truncated = False  # what is lost lies after the last chunk (the summary); the footer is there
+                    break
+                # no end of file: a cut (a killed recorder), or damage before the end of what is there
+                error = _unreadable(last_good, size, exc) if short and end < size and not isinstance(
+                    exc, RecordLengthLimitExceeded) else _cut(last_good, size)
                 truncated = True
                 break
     for td in topics.values():
         td.messages.sort(key=lambda m: m[0])  # stable: file order among equal times
     return Recording(path, topics, truncated, error, orphans, skipped)
+
+
+def _file_end(f, size: int) -> tuple[bool, list[int]]:
+    """Whether the open file ends with the MCAP magic, and the start offsets of its chunks by its
+    summary (empty when the summary cannot be read)."""
+    if size < 2 * len(MAGIC):
+        return False, []
+    f.seek(size - len(MAGIC))
+    if f.read(len(MAGIC)) != MAGIC:
+        return False, []
+    try:
+        from mcap.reader import make_reader
+
+        f.seek(0)
+        summary = make_reader(f).get_summary()
+        starts = sorted(c.chunk_start_offset for c in summary.chunk_indexes) if summary is not None else []
+    except Exception:  # noqa: BLE001 - a damaged summary: sequential reading only
+        starts = []
+    return True, starts
 
 
 def _describe(exc: BaseException) -> str:
@@ -540,8 +564,8 @@ def format_report(result: dict[str, Any]) -> str:
     if result["truncated"]:
         lines.append(f"TRUNCATED (no footer; read up to the last complete chunk): {result.get('error') or ''}".rstrip())
     for d in result.get("damaged") or []:
-        lines.append(f"DAMAGED: the {d['bytes']}-byte record at byte {d['offset']} is unreadable ({d['error']}); "
-                     "it was skipped and its messages are missing, the rest of the file was read")
+        lines.append(f"DAMAGED: bytes {d['offset']}..{d['offset'] + d['bytes'] - 1} are unreadable ({d['error']}); "
+                     "skipped, their messages are missing; reading went on after them")
     lines.append("")
     w = max([len(t) for t in result["topics"]] + [5])
     lines.append(f"{'topic':<{w}}  {'schema':<14} {'node':<14} {'count':>7} {'rate Hz':>9} {'max gap s':>9} "

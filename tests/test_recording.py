@@ -354,8 +354,38 @@ def test_a_damaged_chunk_is_skipped_and_the_rest_of_the_file_is_read(tmp_path):
     res = analyze(damaged)
     assert res["damaged"] == got.skipped and res["messages"] == full.message_count - len(lost)
     report = format_report(res)
-    assert f"DAMAGED: the {bad.chunk_length}-byte record at byte {bad.chunk_start_offset}" in report
+    last = bad.chunk_start_offset + bad.chunk_length - 1
+    assert f"DAMAGED: bytes {bad.chunk_start_offset}..{last} are unreadable (CRCValidationError" in report
     assert "TRUNCATED" not in report
+
+
+def test_zeros_over_the_middle_of_a_complete_file_are_damage_and_the_chunks_after_them_are_read(tmp_path):
+    """A file that keeps its end (footer, magic) but has bytes overwritten mid-way is not a cut: the
+    chunks the damage touches are lost, said so, and reading goes on at the next chunk the summary
+    names."""
+    path = tmp_path / "many.mcap"
+    rec = recmod.Recorder(RUN, path, None, chunk_size=2048, flush_interval=None)
+    rec.start()
+    for i in range(300):
+        rec.feed(K.leader_state, encode("leader_state", RUN, **leader_fields(i)), T0 + i * 1_000_000)
+    rec.stop()
+    full = read_recording(path).topics[K.leader_state].messages
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    data = bytearray(path.read_bytes())
+    a = chunks[3].chunk_start_offset + 100
+    b = chunks[5].chunk_start_offset + 50
+    data[a:b] = bytes(b - a)
+    damaged = tmp_path / "zeros.mcap"
+    damaged.write_bytes(bytes(data))
+    got = read_recording(damaged)
+    assert not got.truncated and got.skipped, got.error
+    msgs = got.topics[K.leader_state].messages
+    assert all(m in full for m in msgs)  # nothing made up from the damaged bytes
+    touched = [c for c in chunks if c.chunk_start_offset < b and c.chunk_start_offset + c.chunk_length > a]
+    kept = [m for m in full if not any(c.message_start_time <= m[0] <= c.message_end_time for c in touched)]
+    assert msgs == kept and len(kept) < len(full)
+    assert "DAMAGED" in format_report(analyze(got)) and "TRUNCATED" not in format_report(analyze(got))
 
 
 def test_cli_stops_on_sigterm_and_prints_summary(tmp_path):
