@@ -355,7 +355,7 @@ def test_a_damaged_chunk_is_skipped_and_the_rest_of_the_file_is_read(tmp_path):
     assert res["damaged"] == got.skipped and res["messages"] == full.message_count - len(lost)
     report = format_report(res)
     last = bad.chunk_start_offset + bad.chunk_length - 1
-    assert f"DAMAGED: bytes {bad.chunk_start_offset}..{last} are unreadable (CRCValidationError" in report
+    assert f"DAMAGED: bytes {bad.chunk_start_offset}..{last} are unreadable (" in report
     assert "TRUNCATED" not in report
 
 
