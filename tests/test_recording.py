@@ -325,15 +325,21 @@ def test_truncation_at_every_kind_of_place(tmp_path):
         read_recording(_cut(Path(recmod.__file__), tmp_path / "not.mcap", 100))
 
 
-def test_a_damaged_chunk_is_skipped_and_the_rest_of_the_file_is_read(tmp_path):
-    """Bytes flipped inside a chunk (its CRC fails): that chunk's messages are missing, said so;
-    every other chunk, and the footer, are read."""
+def _small_chunks(tmp_path: Path) -> Path:
+    """A recording of 300 leader states in chunks of 2 kB."""
     path = tmp_path / "many.mcap"
     rec = recmod.Recorder(RUN, path, None, chunk_size=2048, flush_interval=None)
     rec.start()
     for i in range(300):
         rec.feed(K.leader_state, encode("leader_state", RUN, **leader_fields(i)), T0 + i * 1_000_000)
     rec.stop()
+    return path
+
+
+def test_a_damaged_chunk_is_skipped_and_the_rest_of_the_file_is_read(tmp_path):
+    """Bytes flipped inside a chunk (its decompression or CRC fails): that chunk's messages are missing, said so;
+    every other chunk, and the footer, are read."""
+    path = _small_chunks(tmp_path)
     full = read_recording(path)
     with open(path, "rb") as f:
         chunks = make_reader(f).get_summary().chunk_indexes
@@ -363,12 +369,7 @@ def test_zeros_over_the_middle_of_a_complete_file_are_damage_and_the_chunks_afte
     """A file that keeps its end (footer, magic) but has bytes overwritten mid-way is not a cut: the
     chunks the damage touches are lost, said so, and reading goes on at the next chunk the summary
     names."""
-    path = tmp_path / "many.mcap"
-    rec = recmod.Recorder(RUN, path, None, chunk_size=2048, flush_interval=None)
-    rec.start()
-    for i in range(300):
-        rec.feed(K.leader_state, encode("leader_state", RUN, **leader_fields(i)), T0 + i * 1_000_000)
-    rec.stop()
+    path = _small_chunks(tmp_path)
     full = read_recording(path).topics[K.leader_state].messages
     with open(path, "rb") as f:
         chunks = make_reader(f).get_summary().chunk_indexes
