@@ -25,8 +25,18 @@ class FiniteRange(click.FloatRange):
         return super().convert(rv, param, ctx)
 
 
+JSON_HELP = "Print a JSON summary, alone on standard output (the report goes to standard error)."
+
+
 def emit_json(obj: dict[str, Any]) -> None:
+    """The JSON summary of ``--json``: the only thing such a command writes to standard output."""
     click.echo(strict_json.dumps(obj))
+
+
+def say_text(as_json: bool, message: str = "") -> None:
+    """A line of a command's human-readable report: standard output, or with ``--json`` standard
+    error, so that standard output holds the JSON alone."""
+    click.echo(message, err=as_json)
 
 
 def progress(msg: str) -> None:

@@ -1,7 +1,7 @@
 """The ``swarm`` command line.
 
 Every command that produces results takes ``--json`` and then prints exactly one JSON
-object as its last line of standard output; progress goes to standard error.
+object, alone, on standard output; its report and progress go to standard error.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import numpy as np
 from swarm.params import Cost, Model
 
 from .common import (
+    JSON_HELP,
     MODEL_HELP,
     SEED_MAX,
     FiniteRange,
@@ -27,6 +28,7 @@ from .common import (
     evalset_meta,
     make_evaluator,
     progress,
+    say_text,
 )
 from .storage import PolicyFileError, load_policies, load_policy, read_meta, save_policies
 
@@ -71,7 +73,7 @@ def main() -> None:
               help="Policy file to write (default: qdp_<model>.npz).")
 @click.option("--force", is_flag=True, help="Replace the output file if it exists.")
 @eval_options
-@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary as the last line.")
+@click.option("--json", "as_json", is_flag=True, help=JSON_HELP)
 def qdp(model_name, backups, samples, seed, gamma, eval_models, keep, output, force, substeps, eval_seed,
         trajectories, steps, start, as_json):
     """Compute Quintero's DP policies F_DP(1..N) by sampled value iteration, and fly each.
@@ -162,7 +164,7 @@ def qdp(model_name, backups, samples, seed, gamma, eval_models, keep, output, fo
 @click.option("--save-gamma", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the Γ values (one row per trajectory) as CSV.")
 @click.option("--force", is_flag=True, help="Replace an existing --save-gamma file.")
-@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary as the last line.")
+@click.option("--json", "as_json", is_flag=True, help=JSON_HELP)
 def evaluate(policy, model_name, substeps, eval_seed, trajectories, steps, start, save_gamma, force, as_json):
     """Fly POLICY over the controlled trajectories and report Γ_Ave and σ (4.1).
 
@@ -186,7 +188,7 @@ def evaluate(policy, model_name, substeps, eval_seed, trajectories, steps, start
         row = {"policy": pol.name, "label": pol.label, "gamma_ave": float(gam.mean()),
                "sigma": float(gam.std(ddof=1)), "n": int(gam.size)}
         rows.append(row)
-        click.echo(f"{pol.name:>24s}  in {model.name}:  Γ_Ave {row['gamma_ave']:9.4f}  σ {row['sigma']:9.4f}"
+        say_text(as_json, f"{pol.name:>24s}  in {model.name}:  Γ_Ave {row['gamma_ave']:9.4f}  σ {row['sigma']:9.4f}"
                    f"  n {row['n']}")
     if save_gamma:
         from .storage import atomic_write
@@ -215,7 +217,7 @@ def evaluate(policy, model_name, substeps, eval_seed, trajectories, steps, start
               help="Also write the tables as CSV.")
 @click.option("--force", is_flag=True, help="Replace an existing --markdown or --csv file.")
 @eval_options
-@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary as the last line.")
+@click.option("--json", "as_json", is_flag=True, help=JSON_HELP)
 def compare(policies, baseline, model_name, confidence, markdown, csv_path, force, substeps, eval_seed, trajectories,
             steps, start, as_json):
     """Compare POLICIES against --baseline with the thesis's t-tests (Tables 4.4/4.5).
@@ -245,14 +247,14 @@ def compare(policies, baseline, model_name, confidence, markdown, csv_path, forc
         summaries[pol.name] = gam
         two.extend(two_sample_rows(pol.name, gam, g_base, confidence=confidence))
         paired.extend(paired_rows(pol.name, gam, g_base, confidence=confidence))
-    click.echo(f"Γ in {model.name} ({ev.evalset.n} trajectories × {ev.evalset.steps} steps):")
+    say_text(as_json, f"Γ in {model.name} ({ev.evalset.n} trajectories × {ev.evalset.steps} steps):")
     for name, gam in summaries.items():
-        click.echo(f"  {name:>24s}  Γ_Ave {gam.mean():9.4f}  σ {gam.std(ddof=1):9.4f}"
+        say_text(as_json, f"  {name:>24s}  Γ_Ave {gam.mean():9.4f}  σ {gam.std(ddof=1):9.4f}"
                    + ("   (baseline)" if name == base.name else ""))
     md = (f"### Two-sample t-tests against {base.name} ({model.name})\n\n{format_markdown(two)}\n"
           f"### Paired t-tests against {base.name} ({model.name})\n\n{format_markdown(paired)}")
-    click.echo()
-    click.echo(md)
+    say_text(as_json)
+    say_text(as_json, md)
     outputs = [(markdown, md), (csv_path, format_csv(two) + format_csv(paired).split("\n", 1)[1])]
     for path, text in outputs:
         if path:
@@ -300,7 +302,7 @@ def compare(policies, baseline, model_name, confidence, markdown, csv_path, forc
               help="Result file (Q-table, curve, configuration); default: <label>_<model>.npz.")
 @click.option("--force", is_flag=True, help="Replace the output file if it exists.")
 @eval_options
-@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary as the last line.")
+@click.option("--json", "as_json", is_flag=True, help=JSON_HELP)
 def train(algorithm, alpha, model_name, followers, planner_agents, planner_budget, model_kind, episodes, epsilon,
           alpha_params, seed, train_start, init_path, stride, benchmark_addr, threads, output, force, substeps,
           eval_seed, trajectories, steps, start, as_json):
@@ -398,7 +400,7 @@ def train(algorithm, alpha, model_name, followers, planner_agents, planner_budge
 @click.option("--force", is_flag=True,
               help="Replace finished work in --out made with other settings (a QDP file, learner runs); without "
                    "it such a folder is refused before anything runs.")
-@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary as the last line.")
+@click.option("--json", "as_json", is_flag=True, help=JSON_HELP)
 def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, start, force, as_json):
     """Reproduce the thesis's Experiment I (M1) or II (M2) end to end, or run Experiment III.
 
@@ -472,7 +474,7 @@ def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, start
             w = csv.DictWriter(fh, fieldnames=list(rows[0]))
             w.writeheader()
             w.writerows(rows)
-        click.echo(md)
+        say_text(as_json, md)
         from evaluation.exp3 import grid_figure, learning_figure, learning_markdown, learning_study
 
         (out / "figures").mkdir(exist_ok=True)
@@ -488,7 +490,7 @@ def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, start
         md2 = learning_markdown(learning)
         (out / "tables" / "exp3_learning.md").write_text(md2)
         learning_figure(learning, out / "figures" / "exp3_learning_curves.png")
-        click.echo(md2)
+        say_text(as_json, md2)
         progress(f"tables in {out / 'tables'}, figures in {out / 'figures'}")
         if as_json:
             emit_json({"experiment": "exp3", "rows": rows,
@@ -505,7 +507,7 @@ def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, start
             sys.exit(130)
     out = out_dir / experiment
     for name in sorted((out / "tables").glob("*.md")):
-        click.echo(name.read_text())
+        say_text(as_json, name.read_text())
     progress(f"tables in {out / 'tables'}, figures in {out / 'figures'}, {summary['seconds']:.0f} s")
     if as_json:
         emit_json(summary)
@@ -526,7 +528,8 @@ FIGURES = ("roll", "successors", "cost", "trajectory", "qdp")
 @click.option("--trajectory", "traj", type=click.IntRange(0), default=0, show_default=True,
               help="Which controlled trajectory Figure 4.3 shows.")
 @eval_options
-@click.option("--json", "as_json", is_flag=True, help="Print a JSON list of written files as the last line.")
+@click.option("--json", "as_json", is_flag=True,
+              help="Print the list of files written as JSON, alone on standard output.")
 def plot(figures, out_dir, model_name, qdp_file, policy_addr, traj, substeps, eval_seed, trajectories, steps,
          start, as_json):
     """Draw the thesis's figures as PNG files.
@@ -606,7 +609,7 @@ def plot(figures, out_dir, model_name, qdp_file, policy_addr, traj, substeps, ev
                 sigma=np.array([r["sigma"] for r in rows]), thesis=thesis,
                 title=f"Figure 4.5: Γ_Ave of F_DP(n) ({meta['model']['name']} policies flown in {name})"))
     for p in written:
-        click.echo(str(p))
+        say_text(as_json, str(p))
     if as_json:
         emit_json({"files": [str(p) for p in written]})
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import click
 
-from .common import MODEL_HELP, SEED_MAX, FiniteRange, build_model, emit_json, progress
+from .common import JSON_HELP, MODEL_HELP, SEED_MAX, FiniteRange, build_model, emit_json, progress, say_text
 from .storage import PolicyFileError, load_policy
 
 ROLES = ("leader", "follower", "planner", "evaluator", "recorder", "router")
@@ -110,7 +110,7 @@ class _NodeHelp(argparse.RawDescriptionHelpFormatter):
               help="Lockstep: N spinners at the lowest priority (SCHED_IDLE) keep the CPUs from halting between the "
                    "tick's messages, which raises the tick rate on VMs whose idle vCPUs wake slowly; the CPUs then "
                    "show as busy. Started and stopped by the leader (nodes/idler.py).")
-@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary (with every node's pid) as the last line.")
+@click.option("--json", "as_json", is_flag=True, help=JSON_HELP + " It holds every node's pid.")
 def up(episodes, followers, count, model_name, seed, alpha, planner_agents, planner_budget, planner_mode, plan_barrier,
        clock, speed, stride, baseline, run_id, out_dir, no_recorder, no_evaluator, deadline, faults, zenoh_config,
        staleness, wire, restart, keep_awake, as_json):
@@ -174,13 +174,13 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
         raise click.UsageError(str(exc)) from None
     curve = summary.get("curve") or []
     if curve:
-        click.echo("learning curve (episode: Γ_Ave):")
+        say_text(as_json, "learning curve (episode: Γ_Ave):")
         for pt in curve:
-            click.echo(f"  {pt['episode']:5d}: {pt['gamma_ave']:9.3f}  (σ {pt['sigma']:.3f})")
+            say_text(as_json, f"  {pt['episode']:5d}: {pt['gamma_ave']:9.3f}  (σ {pt['sigma']:.3f})")
     if (summary.get("plots") or {}).get("learning_curve"):
-        click.echo(f"learning-curve plot: {summary['plots']['learning_curve']}")
+        say_text(as_json, f"learning-curve plot: {summary['plots']['learning_curve']}")
     if not no_recorder:
-        click.echo(f"recording: {summary['recording']}")
+        say_text(as_json, f"recording: {summary['recording']}")
     if as_json:
         emit_json(summary)
     if summary.get("interrupted"):
@@ -192,7 +192,7 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
 
 @click.command()
 @click.option("--all", "remove_all", is_flag=True, help="Remove every flocking segment, live creators included.")
-@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary as the last line.")
+@click.option("--json", "as_json", is_flag=True, help=JSON_HELP)
 def clean(remove_all, as_json):
     """Remove stale shared-memory Q-tables (/dev/shm/flocking-*) whose creator has died."""
     from shared.segments import clean_stale, list_segments
@@ -201,10 +201,10 @@ def clean(remove_all, as_json):
     removed = clean_stale(all=remove_all)
     for seg in before:
         mark = "removed" if seg["name"] in removed else "kept"
-        click.echo(f"{mark:8s} {seg['name']}  run {seg.get('run_id')}  creator {seg.get('creator_pid')} "
+        say_text(as_json, f"{mark:8s} {seg['name']}  run {seg.get('run_id')}  creator {seg.get('creator_pid')} "
                    f"({'alive' if seg.get('creator_alive') else 'dead'})")
     if not before:
-        click.echo("no flocking segments")
+        say_text(as_json, "no flocking segments")
     if as_json:
         emit_json({"removed": removed, "kept": [s["name"] for s in before if s["name"] not in removed]})
 
@@ -213,7 +213,8 @@ def clean(remove_all, as_json):
 @click.argument("recording", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Write learning-curve and trajectory plots (PNG) here.")
-@click.option("--json", "as_json", is_flag=True, help="Print the analysis as JSON on the last line.")
+@click.option("--json", "as_json", is_flag=True,
+              help="Print the analysis as JSON, alone on standard output (the report goes to standard error).")
 def analyze(recording, out_dir, as_json):
     """Analyse a recorded run (MCAP): Γ_Ave over episodes as the evaluator published it,
     message counts and rates per topic and node, gaps in each stream (by the recorded
@@ -226,7 +227,7 @@ def analyze(recording, out_dir, as_json):
         result = run_analyze(recording, out_dir)
     except Exception as exc:  # noqa: BLE001 - an unreadable recording gets one clear error
         raise click.ClickException(f"cannot analyse {recording}: {exc}") from None
-    click.echo(format_report(result))
+    say_text(as_json, format_report(result))
     if as_json:
         emit_json(result)
 

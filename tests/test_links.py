@@ -350,8 +350,8 @@ def test_recorded_link_counts_balance_and_match_the_settings(lossy_runs):
     res = subprocess.run([sys.executable, "-m", "swarm_cli.main", "analyze", s["recording"], "--json"],
                          capture_output=True, text=True, timeout=120, cwd=REPO)
     assert res.returncode == 0, res.stderr[-2000:]
-    assert json.loads(res.stdout.strip().splitlines()[-1])["links"] == json.loads(json.dumps(links))
-    assert "follower->leader" in res.stdout
+    assert json.loads(res.stdout)["links"] == json.loads(json.dumps(links))  # the JSON, alone on stdout
+    assert "follower->leader" in res.stderr  # and the report on stderr
 
 
 def test_the_same_fault_seed_gives_the_same_counts(lossy_runs):

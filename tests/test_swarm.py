@@ -67,7 +67,7 @@ def test_the_learning_curve_is_plotted_into_the_run_folder(swarm_run):
     png = Path(summary["plots"]["learning_curve"])
     assert png.name == "learning_curve.png" and png.parent.name == run
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
-    assert f"learning-curve plot: {png}" in res.stdout
+    assert f"learning-curve plot: {png}" in res.stderr  # with --json the report goes to stderr
 
 
 def test_message_counts_are_what_the_run_implies(swarm_run):
