@@ -428,8 +428,8 @@ def test_a_swarm_survives_the_crash_of_each_node_in_turn(tmp_path):
     cli = subprocess.run([sys.executable, "-m", "swarm_cli.main", "analyze", str(rec_out), "--json"],
                          capture_output=True, text=True, timeout=120)
     assert cli.returncode == 0, cli.stderr
-    assert json.loads(cli.stdout.strip().splitlines()[-1])["messages"] == crashed["messages"]
-    assert "TRUNCATED" in cli.stdout
+    assert json.loads(cli.stdout)["messages"] == crashed["messages"]  # the JSON alone on stdout
+    assert "TRUNCATED" in cli.stderr  # the report on stderr
     # the restarted recorder wrote a new, complete file, to the end of the run
     second = tmp_path / f"{run}.1.mcap"
     assert _last_json(logs["recorder.1"])["path"] == str(second)

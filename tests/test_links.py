@@ -300,7 +300,8 @@ def _ack_links(summary: dict) -> dict[str, dict]:
 
 def test_a_lockstep_swarm_with_half_its_acks_lost_completes(lossy_runs):
     for s, _ in lossy_runs:
-        assert all(code == 0 for code in s["exit_codes"].values()), s["exit_codes"]
+        bad = {name: code for name, code in s["exit_codes"].items() if code != 0}
+        assert not bad, f"nodes that exited with an error: {bad}; logs in {s['out']}"
         lead = s["leader"]
         assert lead["episodes"] == EPISODES and lead["ticks"] == EPISODES * (STEPS + 1)
         # the lost acknowledgements did reach the clock: ticks ran into the deadline, and the run still ended
