@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import bisect
+import io
 import json
 import struct
 import sys
@@ -30,6 +31,8 @@ from mcap.records import Channel, Footer, Message, Schema
 from mcap.stream_reader import StreamReader
 
 MAGIC = b"\x89MCAP0\r\n"
+CHUNK_OPCODE = 0x06
+"""The opcode of an MCAP chunk record."""
 MAX_JUMPS = 50
 """Tick jumps listed per topic (all are counted)."""
 
@@ -89,16 +92,60 @@ def _node_of(topic: str, channel: Channel, schema: str | None) -> str | None:
 
 def read_recording(path: str | Path) -> Recording:
     """Read every message of an MCAP recording; raises ``ValueError`` if it is not an MCAP file
-    at all, never for a truncated one."""
+    at all, never for a truncated or damaged one.
+
+    A complete file (it ends with the magic) whose summary can be read is read chunk by chunk,
+    by the summary's chunk index, with the schemas and channels of the summary: a damaged chunk
+    is skipped (:attr:`Recording.skipped`) and costs only its own messages. Any other file (a
+    recorder killed before its footer, a damaged summary) is read sequentially, record by
+    record, up to the cut; a chunk that fails its CRC or decompression there is skipped too."""
     path = Path(path)
     topics: dict[str, TopicData] = {}
     schemas: dict[int, Schema] = {}
     channels: dict[int, TopicData] = {}
     truncated = True
     error: str | None = None
-    orphans = 0
     skipped: list[dict[str, Any]] = []
+    count = {"orphans": 0}
     size = path.stat().st_size
+
+    def take(record: Any) -> None:
+        nonlocal truncated
+        if isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            if record.id in channels:
+                return
+            sch = schemas.get(record.schema_id)
+            name = sch.name if sch is not None else None
+            doc = None
+            if sch is not None and sch.encoding == "jsonschema":
+                try:
+                    doc = json.loads(sch.data)
+                except ValueError:
+                    doc = None
+            td = topics.get(record.topic)
+            if td is None:
+                td = TopicData(record.topic, name, _node_of(record.topic, record, name), schema_data=doc,
+                               message_encoding=record.message_encoding)
+                topics[record.topic] = td
+            channels[record.id] = td
+        elif isinstance(record, Message):
+            td = channels.get(record.channel_id)
+            if td is None:
+                count["orphans"] += 1
+                return
+            try:
+                msg = json.loads(record.data)
+            except (ValueError, UnicodeDecodeError):
+                msg = None
+            if isinstance(msg, dict):
+                td.messages.append((record.log_time, msg))
+            else:  # not JSON, or JSON that is not an object: no message of this project
+                td.undecodable += 1
+        elif isinstance(record, Footer):
+            truncated = False  # the trailing magic is still checked by the reader
+
     with open(path, "rb") as f:
         head = f.read(len(MAGIC))
         if len(head) == len(MAGIC) and head != MAGIC:
@@ -109,102 +156,101 @@ def read_recording(path: str | Path) -> Recording:
             return Recording(path, topics, True, "the file is empty" if not head else
                              f"the file ends at byte {len(head)}, inside the MCAP magic", 0)
         # a file that ends with the magic has its end (a footer before it): what fails inside it is
-        # damage, and its summary, if readable, says where the chunks after the damage start
-        complete, chunk_starts = _file_end(f, size)
-        f.seek(0)
-        # Sequential reading needs no summary; validate_crcs checks each chunk's CRC, and a
-        # chunk is yielded only once it is complete, so a cut chunk is dropped whole. No record
-        # can be longer than the file: a damaged length is refused rather than read for ever.
-        reader = StreamReader(f, validate_crcs=True, record_size_limit=size)
-        last_good = 0  # where the last record read whole ends
-        while True:
-            try:
-                for record in reader.records:
-                    last_good = f.tell()
-                    if isinstance(record, Schema):
-                        schemas[record.id] = record
-                    elif isinstance(record, Channel):
-                        if record.id in channels:
-                            continue
-                        sch = schemas.get(record.schema_id)
-                        name = sch.name if sch is not None else None
-                        doc = None
-                        if sch is not None and sch.encoding == "jsonschema":
-                            try:
-                                doc = json.loads(sch.data)
-                            except ValueError:
-                                doc = None
-                        td = topics.get(record.topic)
-                        if td is None:
-                            td = TopicData(record.topic, name, _node_of(record.topic, record, name), schema_data=doc,
-                                           message_encoding=record.message_encoding)
-                            topics[record.topic] = td
-                        channels[record.id] = td
-                    elif isinstance(record, Message):
-                        td = channels.get(record.channel_id)
-                        if td is None:
-                            orphans += 1
-                            continue
-                        try:
-                            msg = json.loads(record.data)
-                        except (ValueError, UnicodeDecodeError):
-                            msg = None
-                        if isinstance(msg, dict):
-                            td.messages.append((record.log_time, msg))
-                        else:  # not JSON, or JSON that is not an object: no message of this project
-                            td.undecodable += 1
-                    elif isinstance(record, Footer):
-                        truncated = False  # the trailing magic is still checked by the reader
-                if truncated:
-                    error = f"the file ends at byte {size} without a footer"
-                break
-            except Exception as exc:  # noqa: BLE001 - a cut, a bad CRC, a damaged chunk or record frame
-                end = f.tell()
-                short = isinstance(exc, (EndOfFile, struct.error, EOFError, RecordLengthLimitExceeded))
-                if not short and last_good < end < size:
-                    # the damaged record was read whole (its frame is sound): skip it, read on after it
-                    skipped.append({"offset": last_good, "bytes": end - last_good, "error": _describe(exc)})
-                    last_good = end
-                    reader = StreamReader(f, skip_magic=True, validate_crcs=True, record_size_limit=size)
-                    continue
-                if complete:  # the file has its end: damage, not a cut; read on from the next chunk, if any
-                    nxt = next((c for c in chunk_starts if c > last_good), None)
-                    skipped.append({"offset": last_good, "bytes": (nxt if nxt is not None else size) - last_good,
+        # damage, not a cut
+        complete, summary = _file_end(f, size)
+        if summary is not None:
+            for sch in sorted(summary.schemas.values(), key=lambda x: x.id):
+                take(sch)
+            for ch in sorted(summary.channels.values(), key=lambda x: x.id):
+                take(ch)
+            for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+                f.seek(ci.chunk_start_offset)
+                try:
+                    records = _chunk_records(f.read(ci.chunk_length), ci.chunk_length)
+                except Exception as exc:  # noqa: BLE001 - a damaged chunk costs its own messages only
+                    skipped.append({"offset": ci.chunk_start_offset, "bytes": ci.chunk_length,
                                     "error": _describe(exc)})
-                    if nxt is not None:
-                        f.seek(nxt)
-                        last_good = nxt
-                        reader = StreamReader(f, skip_magic=True, validate_crcs=True, record_size_limit=size)
-                        continue
-                    truncated = False  # what is lost lies after the last chunk (the summary); the footer is there
-                    break
-                # no end of file: a cut (a killed recorder), or damage before the end of what is there
-                error = _unreadable(last_good, size, exc) if short and end < size and not isinstance(
-                    exc, RecordLengthLimitExceeded) else _cut(last_good, size)
+                    continue
+                for record in records:
+                    take(record)
+            truncated = False
+        else:
+            error, damaged_end = _read_sequentially(f, size, complete, take, skipped)
+            if damaged_end:  # a complete file, damaged where no summary can lead past it: not a cut
+                truncated = False
+            elif error is not None:  # stopped early: the file ends before its end, whatever was read
                 truncated = True
-                break
     for td in topics.values():
         td.messages.sort(key=lambda m: m[0])  # stable: file order among equal times
-    return Recording(path, topics, truncated, error, orphans, skipped)
+    return Recording(path, topics, truncated, error, count["orphans"], skipped)
 
 
-def _file_end(f, size: int) -> tuple[bool, list[int]]:
-    """Whether the open file ends with the MCAP magic, and the start offsets of its chunks by its
-    summary (empty when the summary cannot be read)."""
+def _chunk_records(data: bytes, length: int) -> list[Any]:
+    """The records inside one chunk record (``data``, its bytes as the chunk index gives them),
+    its CRC checked; raises on anything that is not one whole, sound chunk."""
+    if len(data) != length or len(data) < 9 or data[0] != CHUNK_OPCODE \
+            or int.from_bytes(data[1:9], "little") != length - 9:
+        raise ValueError("no chunk record at the offset and length the summary gives")
+    out: list[Any] = []
+    reader = StreamReader(io.BytesIO(data), skip_magic=True, validate_crcs=True, record_size_limit=length)
+    try:
+        for record in reader.records:
+            out.append(record)
+    except EndOfFile:  # the chunk's records are all out
+        pass
+    return out
+
+
+def _read_sequentially(f, size: int, complete: bool, take, skipped: list) -> tuple[str | None, bool]:
+    """Read the file record by record from its start, passing each to ``take``; returns (why the
+    reading stopped early, or None; whether it stopped on damage in a complete file)."""
+    f.seek(0)
+    # validate_crcs checks each chunk's CRC, and a chunk is yielded only once it is complete, so
+    # a cut chunk is dropped whole. No record can be longer than the file: a damaged length is
+    # refused rather than read for ever.
+    reader = StreamReader(f, validate_crcs=True, record_size_limit=size)
+    last_good = 0  # where the last record read whole ends
+    while True:
+        try:
+            for record in reader.records:
+                last_good = f.tell()
+                take(record)
+            return None, False
+        except Exception as exc:  # noqa: BLE001 - a cut, a bad CRC, a damaged chunk or record frame
+            end = f.tell()
+            short = isinstance(exc, (EndOfFile, struct.error, EOFError, RecordLengthLimitExceeded))
+            if not short and last_good < end < size:
+                # the damaged record was read whole (its frame is sound): skip it, read on after it
+                skipped.append({"offset": last_good, "bytes": end - last_good, "error": _describe(exc)})
+                last_good = end
+                reader = StreamReader(f, skip_magic=True, validate_crcs=True, record_size_limit=size)
+                continue
+            if complete:  # the file has its end but no readable summary: the rest cannot be found
+                skipped.append({"offset": last_good, "bytes": size - last_good, "error": _describe(exc)})
+                return (_unreadable(last_good, size, exc), True)
+            # no end of file: a cut (a killed recorder), or damage before the end of what is there
+            cut = not (short and end < size) or isinstance(exc, RecordLengthLimitExceeded)
+            return (_cut(last_good, size) if cut else _unreadable(last_good, size, exc)), False
+
+
+def _file_end(f, size: int) -> tuple[bool, Any]:
+    """Whether the open file ends with the MCAP magic, and then its summary if it can be read and
+    indexes its chunks (else None)."""
     if size < 2 * len(MAGIC):
-        return False, []
+        return False, None
     f.seek(size - len(MAGIC))
     if f.read(len(MAGIC)) != MAGIC:
-        return False, []
+        return False, None
     try:
         from mcap.reader import make_reader
 
         f.seek(0)
         summary = make_reader(f).get_summary()
-        starts = sorted(c.chunk_start_offset for c in summary.chunk_indexes) if summary is not None else []
     except Exception:  # noqa: BLE001 - a damaged summary: sequential reading only
-        starts = []
-    return True, starts
+        return True, None
+    if summary is None or not summary.chunk_indexes:
+        return True, None
+    return True, summary
 
 
 def _describe(exc: BaseException) -> str:
@@ -390,7 +436,8 @@ def analyze(path: str | Path | Recording, out_dir: str | Path | None = None,
     ``topics`` (topic → {count, rate_hz, node, schema}; ``rate_hz`` is (count − 1) / span of the
     log times, the intervals per second, None below two messages), ``node_rates`` (node → the
     same rate over all the node's messages), ``damaged`` (:attr:`Recording.skipped`: records
-    skipped as unreadable), ``nodes`` (node → messages,
+    skipped as unreadable), ``orphans`` (messages left out because their channel's definition was
+    not read), ``nodes`` (node → messages,
     each message counted for the node it names in its ``node`` field, else for the topic's node:
     the node segment of its key, or for the leader's and the evaluator's own keys the one node of
     that role the status messages name), ``gaps`` (topic → {max_gap_s, and for tick streams
@@ -444,7 +491,7 @@ def analyze(path: str | Path | Recording, out_dir: str | Path | None = None,
         "messages": rec.message_count, "duration_s": ((t_max - t_min) / 1e9 if t_min is not None else 0.0),
         "gamma": gamma, "topics": topics, "nodes": dict(sorted(nodes.items())),
         "node_rates": {who: _rate(node_times[who]) for who in sorted(nodes)}, "gaps": gaps,
-        "liveliness": liveliness, "links": link_table(rec), "damaged": rec.skipped,
+        "liveliness": liveliness, "links": link_table(rec), "damaged": rec.skipped, "orphans": rec.orphans,
     }
     if out_dir is not None:
         result["plots"] = write_plots(rec, Path(out_dir), gamma, episode)
@@ -566,6 +613,9 @@ def format_report(result: dict[str, Any]) -> str:
     for d in result.get("damaged") or []:
         lines.append(f"DAMAGED: bytes {d['offset']}..{d['offset'] + d['bytes'] - 1} are unreadable ({d['error']}); "
                      "skipped, their messages are missing; reading went on after them")
+    if result.get("orphans"):
+        lines.append(f"ORPHANS: {result['orphans']} messages of channels whose definition was not read (in a "
+                     "skipped or cut part of the file) are left out")
     lines.append("")
     w = max([len(t) for t in result["topics"]] + [5])
     lines.append(f"{'topic':<{w}}  {'schema':<14} {'node':<14} {'count':>7} {'rate Hz':>9} {'max gap s':>9} "

@@ -389,6 +389,40 @@ def test_zeros_over_the_middle_of_a_complete_file_are_damage_and_the_chunks_afte
     assert "DAMAGED" in format_report(analyze(got)) and "TRUNCATED" not in format_report(analyze(got))
 
 
+def test_a_damaged_chunk_length_or_a_first_topic_in_a_lost_chunk_costs_that_chunk_only(tmp_path):
+    """Damage that still frames as records (a chunk's length field, its opcode) loses only that
+    chunk's messages, by the summary's chunk index; and the messages of a channel first defined in
+    a damaged chunk are still read from the later chunks (the summary defines every channel)."""
+    path = tmp_path / "two.mcap"
+    rec = recmod.Recorder(RUN, path, None, chunk_size=2048, flush_interval=None)
+    rec.start()
+    for i in range(300):
+        rec.feed(K.leader_state, encode("leader_state", RUN, **leader_fields(i)), T0 + 2 * i * 1_000_000)
+        if i >= 20:  # a second topic, first seen in the second chunk or so
+            rec.feed(K.follower_state("f1"), encode("follower_state", RUN, **follower_fields("f1", 0, i)),
+                     T0 + (2 * i + 1) * 1_000_000)
+    rec.stop()
+    full = read_recording(path)
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    first_f1 = min(m[0] for m in full.topics[K.follower_state("f1")].messages)
+    bad = next(c for c in chunks if c.message_start_time <= first_f1 <= c.message_end_time)
+    for how in ("length", "opcode"):
+        data = bytearray(path.read_bytes())
+        if how == "length":
+            data[bad.chunk_start_offset + 2] ^= 0x40  # a bit of the chunk's length field
+        else:
+            data[bad.chunk_start_offset] = 0x7F  # an opcode no reader knows
+        damaged = tmp_path / f"{how}.mcap"
+        damaged.write_bytes(bytes(data))
+        got = read_recording(damaged)
+        assert not got.truncated and got.orphans == 0, how
+        assert [(d["offset"], d["bytes"]) for d in got.skipped] == [(bad.chunk_start_offset, bad.chunk_length)], how
+        for topic, td in full.topics.items():
+            want = [m for m in td.messages if not bad.message_start_time <= m[0] <= bad.message_end_time]
+            assert got.topics[topic].messages == want, (how, topic)
+
+
 def test_cli_stops_on_sigterm_and_prints_summary(tmp_path):
     out = tmp_path / "cli.mcap"
     port = free_port()
