@@ -77,7 +77,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         t_end = time.monotonic() + args.settle_timeout
         while any(writers.values()) and time.monotonic() < t_end and not node.stop.is_set():
             node.get(0.05)
-        left = sorted(n for alive in writers.values() for n in alive)
+        # set.copy() runs under the GIL in one piece: the liveliness callbacks may change the sets meanwhile
+        left = sorted(n for alive in writers.values() for n in alive.copy())
         if left:
             print(f"[{node.name}] the final table is evaluated while {', '.join(left)} may still write into it "
                   f"(--settle-timeout {args.settle_timeout:g} s)", file=sys.stderr)

@@ -408,7 +408,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     plan_expected: set[str] = set()
     # (stopped after the episodes; should this process die first, each spinner sees it and exits)
     spinners = idler.start(args.keep_awake) if lockstep else []
-    node.counters["keep_awake"] = len(spinners)
+    node.counters["keep_awake"] = len(spinners)  # started (the summary counts those still spinning at the end)
     t0, cpu0 = time.perf_counter(), time.process_time()
     for e in range(first, args.episodes):
         if node.stop.is_set():
@@ -489,6 +489,7 @@ def run_from_args(args: argparse.Namespace) -> int:
                 and time.perf_counter() < t_wait and not node.stop.is_set():
             handle(node.get(0.05))
     elapsed, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+    spun = sum(p.poll() is None for p in spinners)  # those still spinning when the episodes ended
     idler.stop(spinners)
     stopped = node.stop.is_set()
     # 'done' names the episodes flown (all of them, or where a stop cut the run short): the evaluator's
@@ -504,7 +505,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             table.unlink()
     node.close({"node": node.name, "role": "leader", "episodes": int(node.counters["episodes"]), "ticks": ticks,
                 "tick_timeouts": timeouts, "seconds": elapsed, "ticks_per_s": ticks / elapsed if elapsed else 0.0,
-                "cpu_seconds": cpu, "keep_awake": len(spinners),
+                "cpu_seconds": cpu, "keep_awake": spun,
                 "first_episode": first, "table": how, "stopped": stopped,
                 "checkpoints": int(node.counters["checkpoints"])})
     return 0

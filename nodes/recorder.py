@@ -242,6 +242,8 @@ class Recorder:
             try:
                 self._writer.finish()
             except Exception as exc:
+                self.at_risk += self._pending  # the last chunk, written by finish()
+                self._pending = 0
                 self.error = self.error or f"finishing the MCAP failed: {exc}"
                 print(f"[recorder] {self.error}", file=self.log)
             self._file.close()
@@ -297,6 +299,9 @@ class Recorder:
                 try:
                     self._handle(item)
                 except Exception as exc:  # never let one sample kill the recording
+                    # the chunk in progress may have gone with it (a full chunk is written as a sample is added)
+                    self.at_risk += self._pending
+                    self._pending = 0
                     self._write_failed(f"writing a sample of {item[1]} failed: {exc!r}")
             if (self.flush_interval is not None and self._pending
                     and time.monotonic() - self._last_flush >= self.flush_interval):

@@ -57,7 +57,7 @@ class _NodeHelp(argparse.RawDescriptionHelpFormatter):
     def _get_help_string(self, action):
         text = action.help or ""
         if (action.required or any(action.default is d for d in (None, False, argparse.SUPPRESS))
-                or "default" in text.lower() or not action.option_strings):
+                or action.default == "" or "default" in text.lower() or not action.option_strings):
             return text
         return f"{text} (default: %(default)s)"
 

@@ -100,6 +100,14 @@ RESTARTED_GRACE = 10.0
 before it is stopped [s]: one that came back around the end may not have heard 'done' (its final
 evaluation or footer takes well under a second when it has)."""
 
+OTHERS_GRACE = 15.0
+"""After the run's 'done', how long the followers and the planner are given to end by themselves
+before they are stopped [s] (the evaluator and the recorder get up to 120 s)."""
+EVALUATOR_SETTLE = OTHERS_GRACE + 20.0
+"""The evaluator's --settle-timeout in a launched swarm: its wait for the followers and the planner
+to leave outlasts their grace and the stop that follows (a stopped node closes within seconds),
+and stays well inside the launcher's 120 s for the evaluator."""
+
 RESTART_LEADER_GRACE = 60.0
 """With --restart, how long nodes whose clock link is faulted wait for a leader that has gone
 before they stop [s] (``FLOCK_LEADER_GRACE``; 3 s otherwise): a restarted leader needs several
@@ -232,7 +240,7 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
         specs.append(("recorder", "recorder", [*common, "--node", "recorder", *connect, "--out", str(rec_path)]))
     if cfg.evaluator:
         ev_args = [*common, "--node", "evaluator", *connect, "--model", cfg.model, "--table", table_name,
-                   "--stride", str(cfg.stride)]
+                   "--stride", str(cfg.stride), "--settle-timeout", str(EVALUATOR_SETTLE)]
         if cfg.baseline:
             ev_args += ["--baseline", cfg.baseline]
         specs.append(("evaluator", "evaluator", ev_args))
@@ -447,7 +455,7 @@ def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say, env: 
         if t_done is None:  # the leader has gone: its 'done' is out, or will never be
             t_done = time.monotonic()
         t_end = time.time() + (5 if watched["failed"] else 120)
-        t_others = time.time() + (5 if watched["failed"] else 15)
+        t_others = time.time() + (5 if watched["failed"] else OTHERS_GRACE)
         stopped: set[str] = set()
 
         def missed_done(p: Proc) -> bool:
@@ -472,9 +480,15 @@ def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say, env: 
                     watched["gammas"][m["episode"]] = m
                     say(f"  final (episode {m['episode']})  Γ_Ave {m['gamma_ave']:9.3f}  σ {m['sigma']:8.3f}")
             for p in procs:
-                if p.name not in stopped and p.popen.poll() is None and missed_done(p):
+                if p.name in stopped or p.popen.poll() is not None:
+                    continue
+                late = p.role not in ("evaluator", "recorder") and time.time() >= t_others
+                if late or missed_done(p):
+                    # a follower or planner still running OTHERS_GRACE s after the end (it missed the 'done',
+                    # or a pass is long) is stopped now: the evaluator waits for the writers to leave
                     stopped.add(p.name)
-                    say(f"  {p.name} came back after the run's end and cannot hear it: stopped")
+                    say(f"  {p.name} came back after the run's end and cannot hear it: stopped" if not late else
+                        f"  {p.name} is still running {OTHERS_GRACE:g} s after the run's end: stopped")
                     try:
                         os.killpg(p.popen.pid, signal.SIGTERM)
                     except ProcessLookupError:

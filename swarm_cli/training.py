@@ -144,6 +144,7 @@ def check_writable(path: Path, force: bool) -> None:
     for parent in path.parents:
         if parent.exists() and not parent.is_dir():
             raise PolicyFileError(f"cannot write {path}: {parent} is not a folder")
+    made = [p for p in (path.parent, *path.parent.parents) if not p.exists()]  # deepest first
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=path.parent)
@@ -151,6 +152,12 @@ def check_writable(path: Path, force: bool) -> None:
         os.unlink(tmp)
     except OSError as exc:
         raise PolicyFileError(f"cannot write {path}: {exc.strerror or exc}") from None
+    finally:
+        for folder in made:  # the folders made for the probe go again; the write makes them when it comes
+            try:
+                folder.rmdir()
+            except OSError:
+                break
 
 
 def rescue_path(path: Path) -> Path:

@@ -526,6 +526,29 @@ def test_a_failed_chunk_close_is_reported_and_the_recording_goes_on(tmp_path):
     assert ticks[-5:] == [5, 6, 7, 8, 9]
 
 
+def test_a_full_chunk_that_fails_to_be_written_is_counted_at_risk(tmp_path):
+    """A chunk closed because it is full goes out as a sample is added: if that write fails (a full
+    disk), the messages the file lacks are at most those counted at risk."""
+    path = tmp_path / "full.mcap"
+    rec = recmod.Recorder(RUN, path, None, chunk_size=2048, flush_interval=None)
+    rec.start()
+    real, calls = rec._file._f.write, []
+
+    def write(data):
+        calls.append(1)
+        if len(calls) == 4:  # the first full chunk
+            raise OSError(28, "No space left on device")
+        return real(data)
+
+    rec._file._f.write = write
+    for k in range(100):
+        rec.feed(K.leader_state, encode("leader_state", RUN, **leader_fields(k)), T0 + k * 1_000_000)
+    s = rec.stop()
+    in_file = read_recording(path).message_count
+    assert s["rejected_by"].get("write_error") == 1 and s["at_risk"] > 0
+    assert 0 < s["messages"] - in_file <= s["at_risk"], (s["messages"], in_file, s["at_risk"])
+
+
 def test_stop_ends_with_a_full_queue_and_a_dead_writer(tmp_path):
     rec = recmod.Recorder(RUN, tmp_path / "full.mcap", None, flush_interval=None)
     rec.start()
