@@ -612,7 +612,7 @@ def format_report(result: dict[str, Any]) -> str:
         lines.append(f"TRUNCATED (no footer; read up to the last complete chunk): {result.get('error') or ''}".rstrip())
     for d in result.get("damaged") or []:
         lines.append(f"DAMAGED: bytes {d['offset']}..{d['offset'] + d['bytes'] - 1} are unreadable ({d['error']}); "
-                     "skipped, their messages are missing; reading went on after them")
+                     "skipped, with whatever messages they held; reading went on after them")
     if result.get("orphans"):
         lines.append(f"ORPHANS: {result['orphans']} messages of channels whose definition was not read (in a "
                      "skipped or cut part of the file) are left out")
