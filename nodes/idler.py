@@ -20,6 +20,7 @@ Run as ``python -m nodes.idler PARENT_PID``.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -45,16 +46,14 @@ def spin(parent: int) -> None:
     ppid = os.getppid()
     while True:
         t_next = time.monotonic() + CHECK_EVERY
-        while time.monotonic() < t_next:
-            pass
+        while time.monotonic() < t_next:  # the spinning itself
+            continue
         if os.getppid() != ppid:
             return
         try:
             os.kill(parent, 0)
         except ProcessLookupError:
             return
-        except PermissionError:  # alive, someone else's (cannot happen for our own parent)
-            pass
 
 
 def start(n: int) -> list[subprocess.Popen]:
@@ -84,10 +83,8 @@ def main(argv: list[str] | None = None) -> int:
         print("usage: python -m nodes.idler PARENT_PID", file=sys.stderr)
         return 2
     set_idle_priority()
-    try:
+    with contextlib.suppress(KeyboardInterrupt):  # Ctrl-C in the leader's terminal reaches its spinners too
         spin(int(argv[0]))
-    except KeyboardInterrupt:
-        pass
     return 0
 
 

@@ -15,7 +15,7 @@ under ``flock/<run>/alive/**`` go to the topic ``flock/<run>/_liveliness`` (sche
 Crash safety: chunks are small (:data:`CHUNK_SIZE`) and the file is flushed after every write
 the MCAP writer makes (it writes whole records: a chunk, its message indexes), and the chunk in
 progress is closed at least every ``flush_interval`` seconds, so a killed recorder loses at most
-the last chunk; ``evaluation.analyze.read_recording`` reads such a file up to its last
+the last chunk; ``evaluation.recording.read_recording`` reads such a file up to its last
 complete chunk. A file is never replaced unless asked (``--force``); a recorder restarted after a
 crash with ``--new-file`` writes the next free ``<stem>.<n>.mcap`` beside its predecessor's file,
 which stays as the crash left it.

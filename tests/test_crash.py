@@ -443,7 +443,7 @@ def test_a_swarm_survives_the_crash_of_each_node_in_turn(tmp_path):
 
 
 def _messages(path: Path, topic: str) -> list[tuple[int, dict]]:
-    from evaluation.analyze import read_recording
+    from evaluation.recording import read_recording
 
     td = read_recording(path).topics.get(topic)
     return td.messages if td is not None else []

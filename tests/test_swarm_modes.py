@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -129,12 +130,10 @@ def test_ctrl_c_stops_every_node_and_removes_the_segment(tmp_path):
 def _cmdlines_with(part: bytes) -> list[str]:
     """Pids of the processes whose command line contains ``part`` (arguments joined by NUL)."""
     found = []
-    for d in os.listdir("/proc"):
-        try:
-            if d.isdigit() and part in Path(f"/proc/{d}/cmdline").read_bytes():
+    for d in filter(str.isdigit, os.listdir("/proc")):
+        with contextlib.suppress(OSError):  # gone meanwhile
+            if part in Path(f"/proc/{d}/cmdline").read_bytes():
                 found.append(d)
-        except OSError:  # gone meanwhile
-            pass
     return found
 
 

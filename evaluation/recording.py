@@ -1,0 +1,263 @@
+"""Reading a swarm recording (the MCAP file written by ``nodes/recorder.py``), whole, cut or damaged.
+
+:func:`read_recording` gives every message of the file, per topic, decoded:
+
+- a complete file (it ends with the MCAP magic) whose summary can be read is read chunk by
+  chunk, by the summary's chunk index, with the summary's schemas and channels, so a damaged
+  chunk costs only its own messages (:attr:`Recording.skipped`);
+- any other file (a recorder killed before its footer, a damaged summary) is read
+  sequentially, record by record; every complete chunk up to the cut is kept, the partial
+  record at the end is dropped and :attr:`Recording.truncated` is set.
+
+``evaluation.analyze`` makes the report of what was read.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
+from mcap.records import Channel, Footer, Message, Schema
+from mcap.stream_reader import StreamReader
+
+MAGIC = b"\x89MCAP0\r\n"
+CHUNK_OPCODE = 0x06
+"""The opcode of an MCAP chunk record."""
+
+@dataclass
+class TopicData:
+    """One topic (one MCAP channel) of a recording."""
+
+    topic: str
+    schema: str | None
+    node: str | None
+    messages: list[tuple[int, dict[str, Any]]] = field(default_factory=list)
+    """(log_time_ns, decoded message) in file order (the recorder's receive order)."""
+    schema_data: dict[str, Any] | None = None
+    """The channel's JSON Schema, parsed."""
+    message_encoding: str = "json"
+    undecodable: int = 0
+    """Messages whose payload was not JSON (not kept in ``messages``)."""
+
+
+@dataclass
+class Recording:
+    path: Path
+    topics: dict[str, TopicData]
+    truncated: bool
+    """The file ends before its footer (a crashed recorder): what was read is every complete
+    chunk before the cut."""
+    error: str | None = None
+    """Why reading stopped early, if it did."""
+    orphans: int = 0
+    """Messages of a channel never defined in the part read (should be 0)."""
+    skipped: list[dict[str, Any]] = field(default_factory=list)
+    """Damaged records (a chunk whose CRC or compression fails) that were skipped, each
+    ``{offset, bytes, error}``: their messages are missing, the rest of the file was read."""
+
+    @property
+    def message_count(self) -> int:
+        return sum(len(t.messages) for t in self.topics.values())
+
+
+def _node_of(topic: str, channel: Channel, schema: str | None) -> str | None:
+    if schema == "liveliness":
+        return None
+    node = channel.metadata.get("node") if channel.metadata else None
+    if node:
+        return node
+    parts = topic.split("/")
+    if len(parts) < 3:
+        return None
+    from shared.keys import node_of
+
+    try:
+        return node_of(topic)
+    except (IndexError, ValueError):
+        return None
+
+
+def read_recording(path: str | Path) -> Recording:
+    """Read every message of an MCAP recording; raises ``ValueError`` if it is not an MCAP file
+    at all, never for a truncated or damaged one.
+
+    A complete file (it ends with the magic) whose summary can be read is read chunk by chunk,
+    by the summary's chunk index, with the schemas and channels of the summary: a damaged chunk
+    is skipped (:attr:`Recording.skipped`) and costs only its own messages. Any other file (a
+    recorder killed before its footer, a damaged summary) is read sequentially, record by
+    record, up to the cut; a chunk that fails its CRC or decompression there is skipped too."""
+    path = Path(path)
+    topics: dict[str, TopicData] = {}
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, TopicData] = {}
+    truncated = True
+    error: str | None = None
+    skipped: list[dict[str, Any]] = []
+    count = {"orphans": 0}
+    size = path.stat().st_size
+
+    def take(record: Any) -> None:
+        nonlocal truncated
+        if isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            if record.id in channels:
+                return
+            sch = schemas.get(record.schema_id)
+            name = sch.name if sch is not None else None
+            doc = None
+            if sch is not None and sch.encoding == "jsonschema":
+                try:
+                    doc = json.loads(sch.data)
+                except ValueError:
+                    doc = None
+            td = topics.get(record.topic)
+            if td is None:
+                td = TopicData(record.topic, name, _node_of(record.topic, record, name), schema_data=doc,
+                               message_encoding=record.message_encoding)
+                topics[record.topic] = td
+            channels[record.id] = td
+        elif isinstance(record, Message):
+            td = channels.get(record.channel_id)
+            if td is None:
+                count["orphans"] += 1
+                return
+            try:
+                msg = json.loads(record.data)
+            except (ValueError, UnicodeDecodeError):
+                msg = None
+            if isinstance(msg, dict):
+                td.messages.append((record.log_time, msg))
+            else:  # not JSON, or JSON that is not an object: no message of this project
+                td.undecodable += 1
+        elif isinstance(record, Footer):
+            truncated = False  # the trailing magic is still checked by the reader
+
+    with open(path, "rb") as f:
+        head = f.read(len(MAGIC))
+        if len(head) == len(MAGIC) and head != MAGIC:
+            raise ValueError(f"{path} is not an MCAP file")
+        if len(head) < len(MAGIC):
+            if not MAGIC.startswith(head):
+                raise ValueError(f"{path} is not an MCAP file")
+            return Recording(path, topics, True, "the file is empty" if not head else
+                             f"the file ends at byte {len(head)}, inside the MCAP magic", 0)
+        # a file that ends with the magic has its end (a footer before it): what fails inside it is
+        # damage, not a cut
+        complete, summary = _file_end(f, size)
+        if summary is not None:
+            for sch in sorted(summary.schemas.values(), key=lambda x: x.id):
+                take(sch)
+            for ch in sorted(summary.channels.values(), key=lambda x: x.id):
+                take(ch)
+            for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+                f.seek(ci.chunk_start_offset)
+                try:
+                    records = _chunk_records(f.read(ci.chunk_length), ci.chunk_length)
+                except Exception as exc:  # noqa: BLE001 - a damaged chunk costs its own messages only
+                    skipped.append({"offset": ci.chunk_start_offset, "bytes": ci.chunk_length,
+                                    "error": _describe(exc)})
+                    continue
+                for record in records:
+                    take(record)
+            truncated = False
+        else:
+            error, damaged_end = _read_sequentially(f, size, complete, take, skipped)
+            if damaged_end:  # a complete file, damaged where no summary can lead past it: not a cut
+                truncated = False
+            elif error is not None:  # stopped early: the file ends before its end, whatever was read
+                truncated = True
+    for td in topics.values():
+        td.messages.sort(key=lambda m: m[0])  # stable: file order among equal times
+    return Recording(path, topics, truncated, error, count["orphans"], skipped)
+
+
+def _chunk_records(data: bytes, length: int) -> list[Any]:
+    """The records inside one chunk record (``data``, its bytes as the chunk index gives them),
+    its CRC checked; raises on anything that is not one whole, sound chunk."""
+    if len(data) != length or len(data) < 9 or data[0] != CHUNK_OPCODE \
+            or int.from_bytes(data[1:9], "little") != length - 9:
+        raise ValueError("no chunk record at the offset and length the summary gives")
+    out: list[Any] = []
+    reader = StreamReader(io.BytesIO(data), skip_magic=True, validate_crcs=True, record_size_limit=length)
+    with contextlib.suppress(EndOfFile):  # raised once the chunk's records are all out
+        out.extend(reader.records)
+    return out
+
+
+def _read_sequentially(f, size: int, complete: bool, take, skipped: list) -> tuple[str | None, bool]:
+    """Read the file record by record from its start, passing each to ``take``; returns (why the
+    reading stopped early, or None; whether it stopped on damage in a complete file)."""
+    f.seek(0)
+    # validate_crcs checks each chunk's CRC, and a chunk is yielded only once it is complete, so
+    # a cut chunk is dropped whole. No record can be longer than the file: a damaged length is
+    # refused rather than read for ever.
+    reader = StreamReader(f, validate_crcs=True, record_size_limit=size)
+    last_good = 0  # where the last record read whole ends
+    while True:
+        try:
+            for record in reader.records:
+                last_good = f.tell()
+                take(record)
+            return None, False
+        except Exception as exc:  # noqa: BLE001 - a cut, a bad CRC, a damaged chunk or record frame
+            end = f.tell()
+            short = isinstance(exc, (EndOfFile, struct.error, EOFError, RecordLengthLimitExceeded))
+            if not short and last_good < end < size:
+                # the damaged record was read whole (its frame is sound): skip it, read on after it
+                skipped.append({"offset": last_good, "bytes": end - last_good, "error": _describe(exc)})
+                last_good = end
+                reader = StreamReader(f, skip_magic=True, validate_crcs=True, record_size_limit=size)
+                continue
+            if complete:  # the file has its end but no readable summary: the rest cannot be found
+                skipped.append({"offset": last_good, "bytes": size - last_good, "error": _describe(exc)})
+                return (_unreadable(last_good, size, exc), True)
+            # no end of file: a cut (a killed recorder), or damage before the end of what is there
+            cut = not (short and end < size) or isinstance(exc, RecordLengthLimitExceeded)
+            return (_cut(last_good, size) if cut else _unreadable(last_good, size, exc)), False
+
+
+def _file_end(f, size: int) -> tuple[bool, Any]:
+    """Whether the open file ends with the MCAP magic, and then its summary if it can be read and
+    indexes its chunks (else None)."""
+    if size < 2 * len(MAGIC):
+        return False, None
+    f.seek(size - len(MAGIC))
+    if f.read(len(MAGIC)) != MAGIC:
+        return False, None
+    try:
+        from mcap.reader import make_reader
+
+        f.seek(0)
+        summary = make_reader(f).get_summary()
+    except Exception:  # noqa: BLE001 - a damaged summary: sequential reading only
+        return True, None
+    if summary is None or not summary.chunk_indexes:
+        return True, None
+    return True, summary
+
+
+def _describe(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+
+
+def _cut(last_good: int, size: int) -> str:
+    """Why a file that simply stops (a killed recorder) was read no further."""
+    if size <= len(MAGIC):
+        return f"the file holds only the {size}-byte MCAP magic: no record"
+    if last_good >= size:
+        return f"the file ends at byte {size}, after its last complete record, without a footer"
+    if last_good <= len(MAGIC):
+        return f"the file ends at byte {size}, inside its first record (nothing after the MCAP magic is whole)"
+    return f"the file ends at byte {size}, inside the record that starts at byte {last_good} (cut short: no footer)"
+
+
+def _unreadable(last_good: int, size: int, exc: BaseException) -> str:
+    return (f"unreadable record at byte {last_good} of {size} ({_describe(exc)}): the rest of the file, "
+            f"{size - last_good} bytes, was not read")
