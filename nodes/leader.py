@@ -408,7 +408,6 @@ def run_from_args(args: argparse.Namespace) -> int:
     plan_expected: set[str] = set()
     # (stopped after the episodes; should this process die first, each spinner sees it and exits)
     spinners = idler.start(args.keep_awake) if lockstep else []
-    node.counters["keep_awake"] = len(spinners)  # started (the summary counts those still spinning at the end)
     t0, cpu0 = time.perf_counter(), time.process_time()
     for e in range(first, args.episodes):
         if node.stop.is_set():

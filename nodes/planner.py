@@ -20,6 +20,7 @@ checkpointed, the table is.
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
 import numpy as np
@@ -123,14 +124,11 @@ def run_from_args(args: argparse.Namespace) -> int:
     def fold(upto: int | None = None) -> None:
         buf.fold(tr.model_f, tr.model_l, upto)
 
-    held_links: dict[tuple[str, str], bool] = {}
-
+    @functools.cache
     def held(agent: str, name: str) -> bool:
-        """Whether this UAV's transitions come through a link delayed in ticks (cached per node)."""
-        if (agent, name) not in held_links:
-            key = node.keys.leader_transition if agent == "leader" else node.keys.follower_transition(name)
-            held_links[agent, name] = node.links.delays_in_ticks(key)
-        return held_links[agent, name]
+        """Whether this UAV's transitions come through a link delayed in ticks (asked once per node)."""
+        return node.links.delays_in_ticks(node.keys.leader_transition if agent == "leader"
+                                          else node.keys.follower_transition(name))
 
     def take(item) -> None:
         nonlocal done, want_plan, last_end

@@ -241,11 +241,8 @@ class Recorder:
         else:
             try:
                 self._writer.finish()
-            except Exception as exc:
-                self.at_risk += self._pending  # the last chunk, written by finish()
-                self._pending = 0
-                self.error = self.error or f"finishing the MCAP failed: {exc}"
-                print(f"[recorder] {self.error}", file=self.log)
+            except Exception as exc:  # the last chunk, written by finish(), may be lost
+                self._write_failed(f"finishing the MCAP failed: {exc}")
             self._file.close()
         self._finished = True
         return self.summary()
@@ -299,21 +296,21 @@ class Recorder:
                 try:
                     self._handle(item)
                 except Exception as exc:  # never let one sample kill the recording
-                    # the chunk in progress may have gone with it (a full chunk is written as a sample is added)
-                    self.at_risk += self._pending
-                    self._pending = 0
+                    # (a full chunk is written as a sample is added: the chunk may have gone with it)
                     self._write_failed(f"writing a sample of {item[1]} failed: {exc!r}")
             if (self.flush_interval is not None and self._pending
                     and time.monotonic() - self._last_flush >= self.flush_interval):
                 try:
                     self._flush_chunk()
                 except Exception as exc:  # a full disk: reported, and the thread goes on draining the queue
-                    self.at_risk += self._pending
-                    self._pending = 0
                     self._last_flush = time.monotonic()
                     self._write_failed(f"closing a chunk failed: {exc!r}")
 
     def _write_failed(self, what: str) -> None:
+        """A write of the MCAP writer failed: counted, reported once, and the messages of the chunk
+        in progress counted at risk (the writer may still write them, or they are lost)."""
+        self.at_risk += self._pending
+        self._pending = 0
         with self._lock:
             self.rejected["write_error"] += 1
         if self.error is None:

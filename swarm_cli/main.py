@@ -562,13 +562,13 @@ def plot(figures, out_dir, model_name, qdp_file, policy_addr, traj, substeps, ev
         curves = qdp_meta.get("curve")
         if qdp_meta.get("kind") != "qdp" or not isinstance(curves, dict) or not curves:
             raise click.ClickException(f"{qdp_file} holds no Γ curve of F_DP(n) (not a file of `swarm qdp`)")
-    for parent in (out_dir, *out_dir.parents):
-        if parent.exists() and not parent.is_dir():
-            raise click.ClickException(f"cannot write into {out_dir}: {parent} is not a folder")
+    from .training import check_folder
+
     try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise click.ClickException(f"cannot make {out_dir}: {exc.strerror or exc}") from None
+        check_folder(out_dir)
+    except PolicyFileError as exc:
+        _fail(exc)
+    out_dir.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     if "roll" in wanted:
         written += plots.roll_bank_figures(build_bank(model), out_dir)
@@ -598,8 +598,7 @@ def plot(figures, out_dir, model_name, qdp_file, policy_addr, traj, substeps, ev
             np.column_stack([lt.x[traj], lt.y[traj]]), {f"follower ({name})": tr[:, :2]},
             out_dir / "fig4_3_trajectory.png",
             title=f"Figure 4.3: trajectory {traj} in {model.name}, Υ = {ups:.2f}"))
-    if qdp_meta is not None:
-        meta = qdp_meta
+    if (meta := qdp_meta) is not None:
         for name, rows in meta["curve"].items():
             thesis = THESIS_TABLE_4_2 if name == "M1" and meta["model"]["name"] == "M1" else (
                 THESIS_TABLE_4_7 if name == "M2" else None)

@@ -141,21 +141,30 @@ def check_writable(path: Path, force: bool) -> None:
         raise PolicyFileError(f"{path} exists; pass --force to replace it")
     if path.is_dir():
         raise PolicyFileError(f"{path} is a folder")
-    for parent in path.parents:
+    check_folder(path.parent, f"cannot write {path}")
+
+
+def check_folder(folder: Path, what: str | None = None) -> None:
+    """``folder`` can be made (no ancestor is a file) and takes files (one is created and removed
+    in it); else PolicyFileError, which starts with ``what``. Nothing is left behind: the folders
+    made for the probe are removed again, the write that follows makes them."""
+    folder = Path(folder)
+    what = what or f"cannot write into {folder}"
+    for parent in (folder, *folder.parents):
         if parent.exists() and not parent.is_dir():
-            raise PolicyFileError(f"cannot write {path}: {parent} is not a folder")
-    made = [p for p in (path.parent, *path.parent.parents) if not p.exists()]  # deepest first
+            raise PolicyFileError(f"{what}: {parent} is not a folder")
+    made = [p for p in (folder, *folder.parents) if not p.exists()]  # deepest first
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=path.parent)
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".", suffix=".probe", dir=folder)
         os.close(fd)
         os.unlink(tmp)
     except OSError as exc:
-        raise PolicyFileError(f"cannot write {path}: {exc.strerror or exc}") from None
+        raise PolicyFileError(f"{what}: {exc.strerror or exc}") from None
     finally:
-        for folder in made:  # the folders made for the probe go again; the write makes them when it comes
+        for made_folder in made:
             try:
-                folder.rmdir()
+                made_folder.rmdir()
             except OSError:
                 break
 
