@@ -218,9 +218,11 @@ def _read_sequentially(f, size: int, complete: bool, take, skipped: list) -> tup
             if complete:  # the file has its end but no readable summary: the rest cannot be found
                 skipped.append({"offset": last_good, "bytes": size - last_good, "error": _describe(exc)})
                 return (_unreadable(last_good, size, exc), True)
-            # no end of file: a cut (a killed recorder), or damage before the end of what is there
-            cut = not (short and end < size) or isinstance(exc, RecordLengthLimitExceeded)
-            return (_cut(last_good, size) if cut else _unreadable(last_good, size, exc)), False
+            # no end of file: a cut (a killed recorder: a record that runs past the end, or claims a
+            # length beyond it), or damage before the end of what is there
+            if end >= size or isinstance(exc, RecordLengthLimitExceeded):
+                return _cut(last_good, size), False
+            return _unreadable(last_good, size, exc), False
 
 
 def _file_end(f, size: int) -> tuple[bool, Any]:
