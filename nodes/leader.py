@@ -408,6 +408,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     plan_expected: set[str] = set()
     # (stopped after the episodes; should this process die first, each spinner sees it and exits)
     spinners = idler.start(args.keep_awake) if lockstep else []
+    spun = 0  # the most spinners seen still spinning at the end of an episode
     t0, cpu0 = time.perf_counter(), time.process_time()
     for e in range(first, args.episodes):
         if node.stop.is_set():
@@ -475,6 +476,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             if table is not None:
                 table.episode = e + 1
             node.counters["episodes"] = e + 1
+            spun = max(spun, sum(p.poll() is None for p in spinners))
             node.counters["ticks"] = ticks
             node.counters["tick_timeouts"] = timeouts
             if (e + 1) % args.checkpoint_every == 0 or e + 1 == args.episodes:
@@ -488,7 +490,6 @@ def run_from_args(args: argparse.Namespace) -> int:
                 and time.perf_counter() < t_wait and not node.stop.is_set():
             handle(node.get(0.05))
     elapsed, cpu = time.perf_counter() - t0, time.process_time() - cpu0
-    spun = sum(p.poll() is None for p in spinners)  # those still spinning when the episodes ended
     idler.stop(spinners)
     stopped = node.stop.is_set()
     # 'done' names the episodes flown (all of them, or where a stop cut the run short): the evaluator's
