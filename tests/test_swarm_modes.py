@@ -111,6 +111,10 @@ def test_ctrl_c_stops_every_node_and_removes_the_segment(tmp_path):
     while time.time() < t_end and "episode" not in seen:
         seen += p.stderr.readline()
     assert "episode" in seen, seen
+    leader = [line.split()[0] for line in procs_of(run) if " node leader " in line]
+    assert len(leader) == 1, procs_of(run)
+    spinning = _cmdlines_with(b"nodes.idler\0" + leader[0].encode())  # the leader's keep-awake spinner runs
+    assert len(spinning) == 1 and os.sched_getscheduler(int(spinning[0])) == os.SCHED_IDLE
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=120)
     assert p.returncode == 130, err[-2000:]
@@ -122,9 +126,9 @@ def test_ctrl_c_stops_every_node_and_removes_the_segment(tmp_path):
     assert len(eps) == len(set(eps))  # no episode evaluated twice (its start, then the stop)
     assert procs_of(run) == []
     assert not Path(f"/dev/shm/flocking-{run}").exists()
-    # the leader's keep-awake spinner ran, and went with it
-    assert s["leader"]["keep_awake"] == 1
-    assert _cmdlines_with(b"nodes.idler\0" + str(s["pids"]["leader"]).encode()) == []
+    # ... and went with it
+    assert str(s["pids"]["leader"]) == leader[0] and s["leader"]["keep_awake"] <= 1
+    assert _cmdlines_with(b"nodes.idler\0" + leader[0].encode()) == []
 
 
 def _cmdlines_with(part: bytes) -> list[str]:
