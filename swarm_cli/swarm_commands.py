@@ -230,5 +230,8 @@ def analyze(recording, out_dir, as_json):
     say_text(as_json, format_report(result))
     if as_json:
         emit_json(result)
+    if result["messages"] == 0:  # a recorder that died at once leaves such a file: nothing to analyse is an error
+        why = f" ({result['error']})" if result.get("error") else ""
+        raise click.ClickException(f"no message could be read from {recording}{why}")
 
 

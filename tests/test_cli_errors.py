@@ -273,3 +273,19 @@ def test_node_help_gives_the_defaults():
     assert r.returncode == 0
     for words in ("(default: 0.1)", "(default: var)", "(default: 30.0)", "(default: M1)", "(default: 0)"):
         assert words in text, words
+
+
+@pytest.mark.parametrize("content, why", [(b"", "the file is empty"),
+                                          (b"\x89MCAP0\r\n", "only the 8-byte MCAP magic")])
+def test_analyze_of_a_recording_with_no_message_is_an_error(content, why, tmp_path):
+    """What a recorder killed at once leaves behind is reported (a cut file), and ends with exit 1:
+    nothing could be analysed. With --json the JSON still comes first, alone on standard output."""
+    import json
+
+    path = tmp_path / "run.mcap"
+    path.write_bytes(content)
+    r = subprocess.run([sys.executable, "-m", "swarm_cli.main", "analyze", str(path), "--json"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert f"no message could be read from {path}" in r.stderr and why in r.stderr
+    assert json.loads(r.stdout)["messages"] == 0
