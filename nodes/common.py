@@ -14,6 +14,7 @@ import sys
 import threading
 import time
 import traceback
+import weakref
 from collections import Counter
 from collections.abc import Callable
 from typing import Any
@@ -26,6 +27,8 @@ from shared.messages import LINKS_PER_MESSAGE, WIRES, MessageError, decode, enco
 from shared.session import open_session, spec_from
 
 PUB_QOS = {"congestion_control": zenoh.CongestionControl.BLOCK}
+_OPEN: weakref.WeakSet = weakref.WeakSet()
+"""The nodes of this process whose session is open (:func:`abandon_open_nodes`)."""
 """Publishers block rather than drop when a subscriber falls behind: the emulated links are
 lossless unless faults are injected on purpose (Zenoh's default drops under congestion)."""
 FLUSH_TIMEOUT = 10.0
@@ -107,6 +110,7 @@ class Node:
         self.wire = wire_of(getattr(args, "wire", None))
         spec = spec_from(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect, args.zenoh_config)
         self.session = open_session(spec)
+        _OPEN.add(self)
         self.token = None
         self.counters: Counter = Counter()
         self.rejected: Counter = Counter()
@@ -344,3 +348,28 @@ class Node:
             extra = {"stopped_leader_gone": True} if self.counters.get("stopped_leader_gone") else {}
             print(json.dumps({**summary, **extra, "links": self.links.snapshot()}), flush=True)
         self.session.close()
+        _OPEN.discard(self)
+
+    def abandon(self) -> None:
+        """Close what :meth:`close` would, without its messages: for a node that an unexpected error
+        stops. Zenoh's callback threads are not daemons, so a session left open keeps the process
+        from exiting (it would hang, token and all, ignoring SIGTERM, since its handler only sets
+        ``stop``)."""
+        self.stop.set()
+        for step in (self.links.stop, *(s.undeclare for s in self._subs),
+                     *([self.token.undeclare] if self.token is not None else []), self.session.close):
+            try:
+                step()
+            except Exception:  # noqa: BLE001 - each step is tried; the error that stopped the node is reported
+                pass
+        self._subs.clear()
+        self.token = None
+        _OPEN.discard(self)
+
+
+def abandon_open_nodes() -> int:
+    """:meth:`Node.abandon` every node of this process that was not closed; returns how many."""
+    nodes = list(_OPEN)
+    for n in nodes:
+        n.abandon()
+    return len(nodes)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import threading
 import time
@@ -118,6 +119,8 @@ def check_args(args: argparse.Namespace) -> None:
             bad(f"--checkpoint: no such directory {str(ck.parent)!r}")
         if ck.is_dir():
             bad(f"--checkpoint: {str(ck)!r} is a directory")
+        if not os.access(ck.parent, os.W_OK | os.X_OK):
+            bad(f"--checkpoint: cannot write into {str(ck.parent)!r}")
     load_faults(getattr(args, "faults", None))  # a bad one ends the process here, with a clear message
 
 
@@ -392,6 +395,12 @@ def run_from_args(args: argparse.Namespace) -> int:
                 node.counters["checkpoint_refused"] += 1
                 print(f"[leader] {exc}; {args.checkpoint} is left as it was", file=sys.stderr)
                 return
+            except OSError as exc:  # a full disk, a folder gone read-only: the run goes on, the last one stays
+                node.counters["checkpoint_failed"] += 1
+                if node.counters["checkpoint_failed"] == 1:  # then counted (summary: checkpoint_failed)
+                    print(f"[leader] checkpoint to {args.checkpoint} failed: {exc}; the run goes on, and "
+                          f"{args.checkpoint} is left as it was", file=sys.stderr)
+                return
             node.counters["checkpoints"] += 1
             node.counters["checkpoint_seconds"] += time.perf_counter() - t
 
@@ -507,5 +516,6 @@ def run_from_args(args: argparse.Namespace) -> int:
                 "tick_timeouts": timeouts, "seconds": elapsed, "ticks_per_s": ticks / elapsed if elapsed else 0.0,
                 "cpu_seconds": cpu, "keep_awake": spun,
                 "first_episode": first, "table": how, "stopped": stopped,
-                "checkpoints": int(node.counters["checkpoints"])})
+                "checkpoints": int(node.counters["checkpoints"]),
+                "checkpoint_failed": int(node.counters["checkpoint_failed"])})
     return 0

@@ -80,11 +80,13 @@ stale ones (``swarm clean``).
 
 from __future__ import annotations
 
+import errno
 import inspect
 import math
 import mmap
 import os
 import re
+import shutil
 import struct
 import time
 from dataclasses import dataclass
@@ -278,6 +280,26 @@ def _table_flat(shm: shared_memory.SharedMemory, shape: tuple[int, ...]) -> np.n
     return np.frombuffer(shm._mmap, dtype="<f4", count=math.prod(shape), offset=DATA_OFFSET)
 
 
+def _reserve(fd: int, size: int, name: str) -> None:
+    """Reserve the segment's pages now (``posix_fallocate``). ftruncate only sets the size: on a
+    /dev/shm too small for the table (Docker's default is 64 MB) the first write to a page that
+    cannot be had would kill the writer with SIGBUS; this way ``create`` fails with a clear error."""
+    try:
+        os.posix_fallocate(fd, 0, size)
+    except OSError as exc:
+        if exc.errno not in (errno.ENOSPC, errno.ENOMEM):
+            if exc.errno in (errno.EOPNOTSUPP, errno.EINVAL):
+                return  # a file system that cannot reserve: go on as before
+            raise
+        try:
+            free = shutil.disk_usage(SHM_DIR).free
+            have = f", {free / 2**20:.0f} MiB free"
+        except OSError:
+            have = ""
+        raise OSError(exc.errno, f"not enough shared memory in {SHM_DIR} for the table {name!r}: it needs "
+                                 f"{size / 2**20:.0f} MiB{have} (in a container, raise --shm-size)") from None
+
+
 def _shm_unlink(name: str) -> None:
     """``shm_unlink`` without the resource tracker. Raises FileNotFoundError if it is gone."""
     if _posixshmem is not None:
@@ -347,6 +369,7 @@ class SharedQTable:
         q = None
         try:
             os.fchmod(shm._fd, 0o600)  # exactly 0600, whatever the umask removed
+            _reserve(shm._fd, size, name)
             if init_arr is not None:  # ftruncate already zero-filled the table
                 q = _table_flat(shm, shape).reshape(shape)
                 q[...] = init_arr

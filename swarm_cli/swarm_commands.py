@@ -37,16 +37,22 @@ def node(ctx, role, node_args):
                                      formatter_class=_NodeHelp)
     mod.add_arguments(parser)
     args = parser.parse_args(list(node_args))
+    from nodes.common import abandon_open_nodes
+
     try:
         code = mod.run_from_args(args)
     except (ValueError, OSError, zenoh.ZError) as exc:
         # bad values (a run id, a budget, an unwritable path, an endpoint Zenoh refuses or finds
         # taken, ...) end with one clear line and exit status 2; FLOCK_DEBUG=1 shows the traceback
+        abandon_open_nodes()
         if os.environ.get("FLOCK_DEBUG"):
             raise
         what = f"Zenoh: {exc}" if isinstance(exc, zenoh.ZError) else str(exc)
         print(f"swarm node {role}: error: {what}", file=sys.stderr)
         sys.exit(2)
+    except BaseException:
+        abandon_open_nodes()  # whatever stopped the node, the process must be able to exit
+        raise
     sys.exit(code)
 
 
@@ -191,22 +197,30 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
 
 
 @click.command()
-@click.option("--all", "remove_all", is_flag=True, help="Remove every flocking segment, live creators included.")
+@click.option("--all", "remove_all", is_flag=True,
+              help="Remove every flocking segment, those of live swarms and foreign files included.")
 @click.option("--json", "as_json", is_flag=True, help=JSON_HELP)
 def clean(remove_all, as_json):
-    """Remove stale shared-memory Q-tables (/dev/shm/flocking-*) whose creator has died."""
-    from shared.segments import clean_stale, list_segments
+    """Remove stale shared-memory Q-tables (/dev/shm/flocking-*): those no process maps whose
+    creator has died, and those with no readable header that no process maps and nothing has
+    touched for a minute. A table that any process still maps is kept (a crashed leader's
+    followers fly on into it, and a restarted leader resumes from it)."""
+    from shared.segments import clean_stale, list_segments, verdict
 
     before = list_segments()
-    removed = clean_stale(all=remove_all)
+    removed = clean_stale(all=remove_all, segments=before)
+    rows = []
     for seg in before:
         mark = "removed" if seg["name"] in removed else "kept"
-        say_text(as_json, f"{mark:8s} {seg['name']}  run {seg.get('run_id')}  creator {seg.get('creator_pid')} "
-                   f"({'alive' if seg.get('creator_alive') else 'dead'})")
+        why = verdict(seg, remove_all)[1]
+        run = f"run {seg['run_id']}" if seg["valid"] else "no header"
+        say_text(as_json, f"{mark:8s} {seg['name']}  {run}: {why}")
+        rows.append({"name": seg["name"], "removed": seg["name"] in removed, "why": why})
     if not before:
         say_text(as_json, "no flocking segments")
     if as_json:
-        emit_json({"removed": removed, "kept": [s["name"] for s in before if s["name"] not in removed]})
+        emit_json({"removed": removed, "kept": [s["name"] for s in before if s["name"] not in removed],
+                   "segments": rows})
 
 
 @click.command()

@@ -139,6 +139,39 @@ def test_the_leader_resumes_from_the_segment_or_the_checkpoint_or_refuses(tmp_pa
     assert not (SHM_DIR / name).exists()
 
 
+def test_a_checkpoint_that_cannot_be_written_leaves_the_run_going_and_the_leader_exits(tmp_path):
+    """A leader whose checkpoint folder goes away mid-run (a full disk or a file system gone
+    read-only fail the same way, with an OSError) says so once, flies on and ends normally. It used
+    to let the error escape with its Zenoh session open, and then hung, token and all, through
+    SIGTERM. A folder it cannot write into at the start is refused before anything starts."""
+    run = f"ckf{os.getpid()}"
+    name = f"flocking-{run}"
+    folder = tmp_path / "ck"
+    folder.mkdir()
+    ck = folder / "c.npz"
+    p = subprocess.Popen([sys.executable, "-m", "swarm_cli.main", "node", "leader", "--run", run, "--node", "leader",
+                          "--table", name, "--create-table", "--episodes", "12", "--steps", "5", "--wait-followers",
+                          "0", "--startup-timeout", "0", "--checkpoint", str(ck), "--checkpoint-every", "1"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        t_end = time.time() + 120
+        while not ck.exists() and p.poll() is None and time.time() < t_end:
+            time.sleep(0.01)
+        assert ck.exists(), "no first checkpoint"
+        folder.rename(tmp_path / "gone")  # in one step: the leader may be writing its next one meanwhile
+        out, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+        _unlink(name)
+    assert p.returncode == 0, err[-2000:]
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["episodes"] == 12 and summary["checkpoints"] >= 1 and summary["checkpoint_failed"] >= 1
+    assert err.count(f"checkpoint to {ck} failed") == 1 and "Traceback" not in err
+    assert not (SHM_DIR / name).exists()
+
+
 # --- the recorder never overwrites ----------------------------------------------------------
 def test_a_restarted_recorder_writes_a_new_file_and_never_touches_the_old_one(tmp_path):
     from nodes.recorder import Recorder

@@ -147,3 +147,34 @@ def test_heard_follows_the_subscribers_of_a_key_in_other_sessions():
         a.close()
         if b is not None:
             b.close()
+
+
+_LEFT_OPEN = """
+import argparse, sys
+from nodes.common import Node, abandon_open_nodes
+args = argparse.Namespace(run="{run}", node="n1", zenoh_mode=None, zenoh_listen="tcp/127.0.0.1:0",
+                          zenoh_connect=None, zenoh_config=None, faults=None, wire=None)
+n = Node(args, "leader")
+n.subscribe(n.keys.clock, "clock", handler=lambda m, k: None)
+n.ready()
+print("abandoned", abandon_open_nodes(), flush=True)
+raise SystemExit(3)  # as an error escaping run_from_args would: the process must still end
+"""
+
+
+def test_a_node_stopped_by_an_error_before_its_close_still_lets_its_process_exit():
+    """Zenoh's callback threads are not daemons: a node left open keeps its process alive for ever
+    (it ignores SIGTERM too, whose handler only sets ``stop``). ``swarm node`` abandons every open
+    node when an error ends it; without that this script does not end."""
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-c", _LEFT_OPEN.format(run=f"{RUN}x")], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        out, err = p.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.communicate()
+        raise AssertionError("the process did not end after its node was abandoned") from None
+    assert p.returncode == 3 and out.strip() == "abandoned 1", err[-2000:]

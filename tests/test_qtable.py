@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from shared.qtable import DATA_OFFSET, SHM_DIR, SharedQTable
-from shared.segments import clean_stale, list_segments
+from shared.segments import GRACE_S, clean_stale, list_segments, verdict
 from swarm.grid import Q_SHAPE
 
 pytestmark = pytest.mark.skipif(not SHM_DIR.is_dir(), reason="needs /dev/shm (Linux POSIX shared memory)")
@@ -477,6 +477,7 @@ def test_lock_free_writers_lose_updates_but_never_tear(tmp_path):
 def test_list_segments_and_clean_stale(tmp_path):
     base = _name()
     live, dead, foreign, other = base + "-a-live", base + "-b-dead", base + "-c-foreign", base + "-d-other"
+    fifo = base + "-c-fifo"
     handles = []
     try:
         t_live = SharedQTable.create(live, "L", shape=SMALL)
@@ -506,18 +507,32 @@ def test_list_segments_and_clean_stale(tmp_path):
         assert any(s["name"] == live for s in list_segments())  # default prefix "flocking-"
         assert list_segments(prefix=other) == []
 
+        assert s_live["mapped_by"] == [os.getpid()] and s_dead["mapped_by"] == [os.getpid()]
+        # a dead creator's table that some process still maps is in use: kept
+        assert clean_stale(prefix=base) == [] and _exists(dead)
+        t_dead.close()
         assert clean_stale(prefix=base) == [dead]
         assert [s["name"] for s in list_segments(prefix=base)] == [live, foreign]
-        assert _exists(live) and _exists(foreign)
+        assert _exists(live) and _exists(foreign)  # the foreign file is too new to be called stale
         assert t_live.q.sum() == 0.0  # the live table is untouched
+        old = time.time() - GRACE_S - 1
+        os.utime(SHM_DIR / foreign, (old, old))
+        os.mkfifo(SHM_DIR / fifo)
+        (s_foreign,) = [s for s in list_segments(prefix=base) if s["name"] == foreign]
+        assert verdict(s_foreign)[0] and "no readable header" in verdict(s_foreign)[1]
+        (s_fifo,) = [s for s in list_segments(prefix=base) if s["name"] == fifo]  # listed without blocking
+        assert s_fifo["error"] == "not a regular file" and not verdict(s_fifo)[0]
+        assert clean_stale(prefix=base) == [foreign]
+        assert _exists(live) and _exists(fifo)
 
-        assert clean_stale(prefix=base, all=True) == [live, foreign]
+        assert clean_stale(prefix=base, all=True) == [live, fifo]
         assert list_segments(prefix=base) == []
         t_dead.unlink()  # its name was removed by clean_stale: still no error
         t_live.unlink()
     finally:
         for h in handles:
             h.close()
+        _remove(live, dead, foreign, fifo)
         _remove(live, dead, foreign, other)
 
 
@@ -533,5 +548,30 @@ def test_an_init_that_does_not_fit_is_a_clear_error_and_leaves_no_segment():
         assert t.q[2, 3].tolist() == [0, 1, 2, 3, 4]
         t.close()
         t.unlink()
+    finally:
+        _remove(name)
+
+
+def test_a_table_that_does_not_fit_in_dev_shm_is_refused_at_creation(monkeypatch):
+    """The pages are reserved when the table is made: a /dev/shm too small for it (Docker's default
+    64 MB against 80 MB) fails create() with a clear error and leaves nothing, instead of a SIGBUS in
+    the first writer (the reservation itself is exercised by every other create in these tests)."""
+    import errno
+
+    import shared.qtable as qt
+
+    name = _name()
+    calls = []
+
+    def full(fd, offset, size):
+        calls.append(size)
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(qt.os, "posix_fallocate", full)
+    try:
+        with pytest.raises(OSError, match="not enough shared memory in /dev/shm for the table") as exc:
+            SharedQTable.create(name, "r", shape=SMALL)
+        assert exc.value.errno == errno.ENOSPC and calls == [DATA_OFFSET + 4 * 60]
+        assert not _exists(name)
     finally:
         _remove(name)
