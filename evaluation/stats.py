@@ -49,7 +49,7 @@ _HYPOTHESIS_TITLES: dict[str, str] = {
     "H2": "H2: one-sided (alternative: policy cheaper than baseline, mean difference < 0)",
 }
 _COLUMNS = ("Policy", "T-value", "DoF", "Significance", "Mean", "Std. Dev.", "Lower", "Upper")
-_CSV_FIELDS = ("hypothesis", "policy", "t", "dof", "p", "mean_diff", "std_dev", "lower", "upper")
+_CSV_FIELDS = ("test", "hypothesis", "policy", "t", "dof", "p", "mean_diff", "std_dev", "lower", "upper")
 
 
 @dataclass(frozen=True)
@@ -67,6 +67,8 @@ class TTestRow:
             (ddof=1) for paired rows.
         lower: lower confidence bound (``-inf`` for H2).
         upper: upper confidence bound.
+        test: ``"two-sample"`` or ``"paired"`` (rows of :func:`two_sample_rows`,
+            :func:`two_sample_rows_from_stats` and :func:`paired_rows`), ``""`` if not said.
     """
 
     policy: str
@@ -78,10 +80,13 @@ class TTestRow:
     std_dev: float
     lower: float
     upper: float
+    test: str = ""
 
     def __post_init__(self) -> None:
         if self.hypothesis not in _HYPOTHESIS_TITLES:
             raise ValueError(f"hypothesis must be 'H1' or 'H2', got {self.hypothesis!r}")
+        if self.test not in ("", "two-sample", "paired"):
+            raise ValueError(f"test must be 'two-sample', 'paired' or '', got {self.test!r}")
 
     def to_dict(self) -> dict[str, str | int | float]:
         """Return the row as a dict of built-in ``str``/``int``/``float`` values.
@@ -96,7 +101,7 @@ class TTestRow:
         """
         out: dict[str, str | int | float] = {}
         for key, value in asdict(self).items():
-            if key in ("policy", "hypothesis"):
+            if key in ("policy", "hypothesis", "test"):
                 out[key] = str(value)
             elif key == "dof":
                 out[key] = int(value)
@@ -141,6 +146,7 @@ def _rows(
     std_dev: float,
     se: float,
     confidence: float,
+    test: str,
 ) -> tuple[TTestRow, TTestRow]:
     """Build the (H1, H2) rows; intervals are ``mean_diff ± q * se`` with Student-t quantiles.
 
@@ -156,10 +162,10 @@ def _rows(
     q_one = float(stats.t.ppf(confidence, dof))
     d, sd = float(mean_diff), float(std_dev)
     h1 = TTestRow(
-        policy, "H1", float(t_two), int(dof), float(p_two), d, sd, d - q_two * se, d + q_two * se
+        policy, "H1", float(t_two), int(dof), float(p_two), d, sd, d - q_two * se, d + q_two * se, test
     )
     h2 = TTestRow(
-        policy, "H2", float(t_less), int(dof), float(p_less), d, sd, -math.inf, d + q_one * se
+        policy, "H2", float(t_less), int(dof), float(p_less), d, sd, -math.inf, d + q_one * se, test
     )
     return h1, h2
 
@@ -205,6 +211,7 @@ def two_sample_rows_from_stats(
         std_dev,
         se,
         confidence,
+        "two-sample",
     )
 
 
@@ -241,6 +248,7 @@ def two_sample_rows(
         std_dev,
         se,
         confidence,
+        "two-sample",
     )
 
 
@@ -284,6 +292,7 @@ def paired_rows(
         sd,
         sd / math.sqrt(n),
         confidence,
+        "paired",
     )
 
 
@@ -336,8 +345,9 @@ def format_markdown(rows: Iterable[TTestRow]) -> str:
 def format_csv(rows: Iterable[TTestRow]) -> str:
     """Render rows as CSV (header + one line per row) at full float precision.
 
-    Columns: hypothesis, policy, t, dof, p, mean_diff, std_dev, lower, upper. Floats are written
-    with ``repr`` so ``-inf`` appears as ``-inf`` (``float()`` parses it back).
+    Columns: test (two-sample or paired), hypothesis, policy, t, dof, p, mean_diff, std_dev,
+    lower, upper. Floats are written with ``repr`` so ``-inf`` appears as ``-inf`` (``float()``
+    parses it back).
     """
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=_CSV_FIELDS, lineterminator="\n")

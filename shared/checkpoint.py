@@ -79,6 +79,25 @@ def write_checkpoint(path: Path, q: np.ndarray, run_id: str, episode: int) -> Pa
     return path
 
 
+def npz_problem(path: str | os.PathLike) -> str | None:
+    """Why the file at ``path`` cannot be an ``.npz`` archive, from its first bytes, or None.
+
+    numpy's ``load`` takes anything that is neither a zip archive nor an ``.npy`` file for a pickle,
+    and then, with ``allow_pickle=False``, advises loading it "unsafely": this says what it is instead.
+    """
+    with open(path, "rb") as f:
+        head = f.read(8)
+    if head.startswith(b"PK\x03\x04") or head.startswith(b"PK\x05\x06"):
+        return None
+    if not head:
+        return "the file is empty"
+    if head.startswith(b"\x93NUMPY"):
+        return "it is a bare .npy array, not an .npz archive"
+    if head.startswith(b"\x89MCAP"):
+        return "it is an MCAP recording (`swarm analyze` reads those), not an .npz archive"
+    return "it is not an .npz archive (a zip file)"
+
+
 def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
     """Read and validate a checkpoint written by :meth:`SharedQTable.checkpoint` (no pickle).
 
@@ -86,6 +105,9 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
     a field is missing or malformed, the dtype is not float32, the stored shape does not match the
     array, or the table holds NaN/inf; OSError if it cannot be read at all.
     """
+    why = npz_problem(path)
+    if why is not None:
+        raise ValueError(f"{path} is not a checkpoint: {why}")
     try:
         z = np.load(path, allow_pickle=False)
     except (zipfile.BadZipFile, EOFError, ValueError) as exc:
@@ -98,12 +120,22 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
             raise ValueError(f"checkpoint {path} lacks {sorted(missing)}")
         try:
             q = z["q"]
-            run_id = str(z["run_id"][()])
-            episode = int(z["episode"][()])
-            shape = tuple(int(n) for n in z["shape"])
-            version = int(z["version"][()]) if "version" in z.files else LAYOUT_VERSION
+            fields = {k: z[k] for k in ("run_id", "episode", "shape", "version") if k in z.files}
         except (zipfile.BadZipFile, EOFError, TypeError, KeyError, IndexError, ValueError, OverflowError) as exc:
             raise ValueError(f"checkpoint {path} is unreadable: {type(exc).__name__}: {exc}") from None
+    # each field of the kind write_checkpoint writes: a str scalar, integer scalars, a 1-D integer array
+    kinds = {"run_id": ("U", 0), "episode": ("ui", 0), "version": ("ui", 0), "shape": ("ui", 1)}
+    for k, a in fields.items():
+        want, ndim = kinds[k]
+        if a.dtype.kind not in want or a.ndim != ndim:
+            raise ValueError(f"checkpoint {path} is malformed: {k} is a {a.ndim}-d {a.dtype} array, not "
+                             f"{'a string' if want == 'U' else 'an integer'} {'scalar' if ndim == 0 else 'vector'}")
+    run_id = str(fields["run_id"][()])
+    episode = int(fields["episode"][()])
+    shape = tuple(int(n) for n in fields["shape"])
+    version = int(fields["version"][()]) if "version" in fields else LAYOUT_VERSION
+    if version != LAYOUT_VERSION:
+        raise ValueError(f"checkpoint {path} has layout version {version}; this build reads version {LAYOUT_VERSION}")
     if q.dtype != np.float32:
         raise ValueError(f"checkpoint {path} holds a {q.dtype} table, not float32")
     if q.shape != shape:

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from shared.checkpoint import npz_problem
 from swarm.grid import STATE_SHAPE
 from swarm.policy import check_policy, check_q, greedy
 
@@ -117,7 +118,7 @@ def _parse_selection(sel: str, labels: np.ndarray) -> list[int]:
 
 def split_address(address: str) -> tuple[Path, str | None]:
     head, sep, tail = address.rpartition(":")
-    if sep and head and not Path(address).exists() and (tail == "all" or tail[:1].isdigit()):
+    if sep and head and not Path(address).exists() and (tail == "all" or tail[:1].isdigit() or Path(head).is_file()):
         return Path(head), tail
     return Path(address), None
 
@@ -132,6 +133,12 @@ def _open(path: Path):
     path = Path(path)
     if not path.exists():
         raise PolicyFileError(f"no such policy file: {path}")
+    try:
+        why = npz_problem(path)
+    except OSError as exc:
+        raise PolicyFileError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if why is not None:
+        raise PolicyFileError(f"{path} is not a policy file: {why}")
     try:
         z = np.load(path, allow_pickle=False)
     except Exception as exc:  # noqa: BLE001 - any unreadable file gets the same clear error

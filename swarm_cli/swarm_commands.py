@@ -185,6 +185,18 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
             say_text(as_json, f"  {pt['episode']:5d}: {pt['gamma_ave']:9.3f}  (σ {pt['sigma']:.3f})")
     if (summary.get("plots") or {}).get("learning_curve"):
         say_text(as_json, f"learning-curve plot: {summary['plots']['learning_curve']}")
+    ev = (summary.get("node_summaries") or {}).get("evaluator") or {}
+    if ev.get("baseline") and ev.get("tests"):
+        b = ev["baseline"]
+        say_text(as_json, f"the final table against {b['name']} (Γ_Ave {b['gamma_ave']:.3f}, σ {b['sigma']:.3f}), "
+                          "t-tests of Γ(final) − Γ(baseline):")
+        for r in ev["tests"]:
+            side = "H1 two-sided" if r["hypothesis"] == "H1" else "H2 final < baseline"
+            t = "-" if r["t"] is None else f"{r['t']:.3f}"
+            say_text(as_json, f"  {r.get('test', ''):10s} {side:20s} t {t:>9s}  dof {r['dof']:4d}  p {r['p']:.3g}  "
+                              f"mean difference {r['mean_diff']:.3f}")
+    if summary.get("final_table"):
+        say_text(as_json, f"final table: {summary['final_table']}")
     if not no_recorder:
         say_text(as_json, f"recording: {summary['recording']}")
     if as_json:
@@ -193,6 +205,9 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
         sys.exit(130)
     if summary.get("failed"):
         click.echo(f"swarm up: the run failed: {summary['failed']}", err=True)
+        sys.exit(1)
+    if summary.get("errors"):  # the run ended, but what it learned or its summary could not all be kept
+        click.echo(f"swarm up: {'; '.join(summary['errors'])}", err=True)
         sys.exit(1)
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -208,12 +209,17 @@ def check_out(cfg: UpConfig) -> None:
 
 
 def launch(cfg: UpConfig, say) -> dict[str, Any]:
-    from shared.qtable import SharedQTable
+    from shared.qtable import SHM_DIR, SharedQTable
     from shared.session import free_port
 
     check_out(cfg)
     run = cfg.run or uuid.uuid4().hex[:10]
     out = cfg.out / run
+    table_name = f"flocking-{run}"
+    if (SHM_DIR / table_name).exists():
+        raise LaunchError(f"the shared table {table_name} exists already: a swarm of run {run} is running, or one "
+                          "left it behind (`swarm clean` removes it once no process maps it); choose another --run")
+    made = not out.exists()
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -225,7 +231,6 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
 
         proto = config_protocol(cfg.zenoh_config)
     endpoint = f"{proto}/127.0.0.1:{port}"
-    table_name = f"flocking-{run}"
     # every node: the run, the Zenoh config file (used unchanged but for the endpoints given
     # here), the fault configuration (applied where each node receives; the recorder never is)
     common = ["--run", run, *(["--zenoh-config", str(cfg.zenoh_config), "--zenoh-mode", "peer"] if cfg.zenoh_config
@@ -275,7 +280,12 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
     signals.install()
     try:
         signals.enter()
-        table = SharedQTable.create(table_name, run_id=run)
+        try:
+            table = SharedQTable.create(table_name, run_id=run)
+        except OSError as exc:  # taken meanwhile, or no room in /dev/shm: nothing started, no folder left
+            if made:
+                shutil.rmtree(out, ignore_errors=True)
+            raise LaunchError(exc.strerror or str(exc)) from None
         signals.leave()
         # the leader listens; start it first so the others have an endpoint to connect to
         for role, name, args in [("leader", "leader", leader_args), *specs]:
@@ -302,6 +312,8 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
         if table is not None:
             try:
                 summary["final_table"] = str(_save_final(table, out, run, cfg))
+            except OSError as exc:  # a full disk: the run's summary is still written (or printed) below
+                summary.setdefault("errors", []).append(f"cannot save the final table: {exc}")
             finally:
                 table.close()
                 table.unlink()
@@ -319,8 +331,24 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
         say(f"  warning: {w}")
     if summary["curve"]:
         summary["plots"] = {"learning_curve": curve_plot(summary["curve"], ev.get("baseline"), out, run, cfg, say)}
-    (out / "summary.json").write_text(strict_json.dumps(summary, indent=1))
+    try:
+        _write_atomic(out / "summary.json", strict_json.dumps(summary, indent=1))
+    except OSError as exc:
+        summary.setdefault("errors", []).append(f"cannot write {out / 'summary.json'}: {exc}")
+    for e in summary.get("errors", []):
+        say(f"  error: {e}")
     return summary
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file in its folder: a full disk leaves no half file."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def run_warnings(cfg: UpConfig, node_summaries: dict[str, dict | None]) -> list[str]:

@@ -141,6 +141,25 @@ def test_unreadable_checkpoints_are_a_clear_error(tmp_path):
     for bad in ("trunc", "empty", "plain", "scalar", "crc"):
         with pytest.raises(ValueError, match="checkpoint"):
             load_checkpoint(tmp_path / f"{bad}.npz")
+    # what is not a zip archive at all is called what it is, not "pickled data" to be loaded unsafely
+    (tmp_path / "noise.npz").write_bytes(bytes(range(256)) * 4)
+    for bad, words in (("noise", "is not a checkpoint: it is not an .npz archive"), ("empty", "the file is empty"),
+                       ("plain", "a bare .npy array")):
+        with pytest.raises(ValueError, match=words):
+            load_checkpoint(tmp_path / f"{bad}.npz")
+    # a layout version this build does not read, and fields of another kind than write_checkpoint's
+    q = np.zeros(SMALL, np.float32)
+    fields = dict(q=q, run_id=np.array("r"), episode=np.array(1, np.uint64), shape=np.array(SMALL),
+                  version=np.array(1, np.uint32))
+    for tag, change, words in (("version", {"version": np.array(99, np.uint32)}, "layout version 99"),
+                               ("runs", {"run_id": np.array(["a", "b"])}, "run_id is a 1-d"),
+                               ("episode", {"episode": np.array(2.7)}, "episode is a 0-d float64"),
+                               ("shape", {"shape": np.array([3.0, 4.0, 5.0])}, "shape is a 1-d float64")):
+        np.savez(tmp_path / f"{tag}.npz", **{**fields, **change})
+        with pytest.raises(ValueError, match=words):
+            load_checkpoint(tmp_path / f"{tag}.npz")
+    np.savez(tmp_path / "fine.npz", **fields)
+    assert load_checkpoint(tmp_path / "fine.npz").episode == 1
     assert load_checkpoint(good).q[1, 1, 1] == 2.5
 
 

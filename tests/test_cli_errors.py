@@ -100,7 +100,11 @@ def _bad_policy_files(tmp):
         np.savez(tmp / f"{name}.npz", **arrays)
         out[tmp / f"{name}.npz"] = words
     np.save(tmp / "plain.npy", np.zeros(3))
-    out[tmp / "plain.npy"] = "not a policy file"
+    out[tmp / "plain.npy"] = "not a policy file: it is a bare .npy array"
+    (tmp / "run.mcap").write_bytes(b"\x89MCAP0\r\n" + bytes(100))
+    out[tmp / "run.mcap"] = "not a policy file: it is an MCAP recording"
+    (tmp / "faults.toml").write_text("[[link]]\nloss = 0.1\n")
+    out[tmp / "faults.toml"] = "not a policy file: it is not an .npz archive"
     return out
 
 
@@ -126,6 +130,15 @@ def test_a_selection_names_each_policy_once_and_refuses_a_reversed_range():
     assert _parse_selection("6,6,2-3,3", labels) == [6, 2, 3]
     with pytest.raises(PolicyFileError, match="N <= M"):
         _parse_selection("10-1", labels)
+
+
+def test_a_bad_selection_of_an_existing_file_is_called_a_bad_selection(tmp_path):
+    from swarm_cli.storage import split_address
+
+    f = tmp_path / "qdp.npz"
+    f.write_bytes(b"")
+    assert split_address(f"{f}:x") == (f, "x")  # then refused by the selection's parser, not as a missing file
+    assert split_address(f"{tmp_path / 'none.npz'}:x") == (tmp_path / "none.npz:x", None)
 
 
 def test_train_checks_its_output_before_it_trains(tmp_path):

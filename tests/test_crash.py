@@ -706,3 +706,20 @@ def test_swarm_up_refuses_a_run_folder_in_use_before_anything_starts(tmp_path):
                              capture_output=True, text=True, timeout=60)
         assert res.returncode == 2 and msg in res.stderr and "Traceback" not in res.stderr, res.stderr
     assert (tmp_path / "r1" / "summary.json").read_text() == "{}"
+
+
+def test_swarm_up_refuses_a_run_whose_table_exists_and_leaves_no_folder(tmp_path):
+    """The table's name is the run's: a second `swarm up --run R` beside a live one (or a left-over
+    table) is one clear line, exit 2, and leaves no run folder (it was a traceback and an empty folder)."""
+    run = f"taken{os.getpid()}"
+    name = f"flocking-{run}"
+    t = SharedQTable.create(name, run_id=run, shape=SMALL)
+    try:
+        res = subprocess.run([sys.executable, "-m", "swarm_cli.main", "up", "--episodes", "1", "--run", run, "--out",
+                              str(tmp_path)], capture_output=True, text=True, timeout=60)
+        assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
+        assert f"the shared table {name} exists already" in res.stderr
+        assert list(tmp_path.iterdir()) == [] and t.q.sum() == 0.0
+    finally:
+        t.close()
+        t.unlink()

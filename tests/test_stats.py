@@ -342,6 +342,7 @@ def test_to_dict_and_csv_round_trip():
 
     parsed = list(csv.DictReader(io.StringIO(format_csv(rows))))
     assert list(parsed[0]) == [
+        "test",
         "hypothesis",
         "policy",
         "t",
@@ -353,6 +354,7 @@ def test_to_dict_and_csv_round_trip():
         "upper",
     ]
     assert [p["hypothesis"] for p in parsed] == ["H1", "H2", "H1", "H2"]
+    assert [p["test"] for p in parsed] == [r.test for r in rows] and rows[0].test in ("two-sample", "paired")
     for row, p in zip(rows, parsed, strict=False):
         assert p["policy"] == row.policy and int(p["dof"]) == row.dof
         for field in ("t", "p", "mean_diff", "std_dev", "lower", "upper"):
