@@ -34,6 +34,9 @@ lossless unless faults are injected on purpose (Zenoh's default drops under cong
 FLUSH_TIMEOUT = 10.0
 """Longest wait [s] of a closing node for the recorders to have received all it sent."""
 LINKS_PERIOD = 1.0
+PARENT_ENV = "FLOCK_PARENT_PID"
+"""Set by `swarm up` for its nodes: the launcher's pid (a node stops once its parent is another)."""
+PARENT_POLL = 0.5
 """Seconds between two publications of a node's link counters (and one more at the end)."""
 LEADER_GRACE = float(os.environ.get("FLOCK_LEADER_GRACE", "3.0"))
 """A node whose clock link is faulted (so that the leader's 'done' may never arrive) stops
@@ -133,6 +136,8 @@ class Node:
         if role != "leader" and self.links.rule_of(self.keys.clock) is not None:
             self._watch_leader()
         self.links.start(LINKS_PERIOD, self.publish_links)
+        if os.environ.get(PARENT_ENV, "").isdigit():
+            self._watch_parent(int(os.environ[PARENT_ENV]))
         for sig in (signal.SIGTERM, signal.SIGINT):
             try:
                 signal.signal(sig, lambda *_: self.stop.set())
@@ -251,6 +256,21 @@ class Node:
         msg = self._decode(sample, "leader_state")
         if msg is not None:
             self.links.advance_tick(msg["episode"], msg["tick"])
+
+    def _watch_parent(self, parent: int) -> None:
+        """A node that `swarm up` started stops, as on SIGTERM, once the launcher is gone: a
+        launcher killed (SIGKILL, an OOM kill) cannot stop its nodes, and they would fly on for
+        nobody. The nodes run in sessions of their own, so a terminal's signals never reach them."""
+
+        def watch() -> None:
+            while not self.stop.wait(PARENT_POLL):
+                if os.getppid() != parent:
+                    print(f"[{self.name}] the launcher (pid {parent}) is gone: stopping", file=sys.stderr, flush=True)
+                    self.counters["stopped_launcher_gone"] = 1
+                    self.stop.set()
+                    return
+
+        threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
     def _watch_leader(self) -> None:
         """With the clock link faulted, the leader's 'done' may be lost: note when the leader

@@ -116,9 +116,12 @@ seconds to come back, and without this they would all have stopped by then."""
 
 
 def node_env(cfg: UpConfig, environ) -> dict[str, str]:
-    """The environment of every node: the launcher's, unbuffered output, the wire of --wire and,
-    with --restart, a leader grace long enough for a restarted leader (a value the user set wins)."""
-    env = {**environ, "PYTHONUNBUFFERED": "1"}
+    """The environment of every node: the launcher's, unbuffered output, the launcher's pid (a node
+    whose launcher is gone stops, :data:`nodes.common.PARENT_ENV`), the wire of --wire and, with
+    --restart, a leader grace long enough for a restarted leader (a value the user set wins)."""
+    from nodes.common import PARENT_ENV
+
+    env = {**environ, "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())}  # nodes stop once the launcher is gone
     if cfg.wire:
         env["FLOCK_WIRE"] = cfg.wire
     if cfg.restart > 0 and "FLOCK_LEADER_GRACE" not in environ:
