@@ -37,6 +37,8 @@ LINKS_PERIOD = 1.0
 PARENT_ENV = "FLOCK_PARENT_PID"
 """Set by `swarm up` for its nodes: the launcher's pid (a node stops once its parent is another)."""
 PARENT_POLL = 0.5
+CLOCK_REPEAT_S = 1.0
+"""A clock message equal to one delivered less than this long ago [s] is a copy (Node._deliver)."""
 """Seconds between two publications of a node's link counters (and one more at the end)."""
 LEADER_GRACE = float(os.environ.get("FLOCK_LEADER_GRACE", "3.0"))
 """A node whose clock link is faulted (so that the leader's 'done' may never arrive) stops
@@ -126,6 +128,8 @@ class Node:
         self._pubs: dict[str, Any] = {}
         self._status_pub = self.session.declare_publisher(self.keys.status(self.name), **PUB_QOS)
         self._direct: dict[str, Callable[[dict, str], None]] = {}
+        self._clock_seen: dict[tuple[int, int, str], float] = {}
+        self._clock_lock = threading.Lock()
         self.links = ReceivingLinks(self.faults, self.name, role, self.keys.base, self._deliver)
         """The receiving end of every link of this node (faults and counters)."""
         self._links_pub = self.session.declare_publisher(self.keys.links(self.name), **PUB_QOS)
@@ -233,7 +237,24 @@ class Node:
         return sub
 
     def _deliver(self, item: tuple[str, dict, str]) -> None:
-        """A received message, past its link: to its handler (:meth:`subscribe`) or the inbox."""
+        """A received message, past its link: to its handler (:meth:`subscribe`) or the inbox.
+
+        A clock message equal to one delivered less than :data:`CLOCK_REPEAT_S` ago (episode, tick
+        and phase) is a copy (a duplicating link's, or the network's) and is dropped, counted as
+        ``clock_repeats_ignored``: acting on it twice would plan or evaluate an episode twice. A
+        leader restarted with --resume announces its episode again only seconds later, and that
+        is acted on."""
+        if item[0] == "clock":
+            m = item[1]
+            ident, now = (m["episode"], m["tick"], m["phase"]), time.monotonic()
+            with self._clock_lock:
+                seen = self._clock_seen.get(ident)
+                self._clock_seen[ident] = now if seen is None or now - seen >= CLOCK_REPEAT_S else seen
+                if len(self._clock_seen) > 64:
+                    self._clock_seen = {k: t for k, t in self._clock_seen.items() if now - t < CLOCK_REPEAT_S}
+            if seen is not None and now - seen < CLOCK_REPEAT_S:
+                self.counters["clock_repeats_ignored"] += 1
+                return
         handler = self._direct.get(item[0])
         if handler is None:
             self.inbox.put(item)
@@ -332,7 +353,11 @@ class Node:
         the clock, and those a link in milliseconds still holds."""
         t_end = time.monotonic() + limit
         last = time.monotonic()
-        while time.monotonic() < t_end and time.monotonic() - last < quiet:
+        while time.monotonic() < t_end:
+            if time.monotonic() - last >= quiet:
+                due = self.links.next_due_ms()  # quiet, but a link still holds something due in time
+                if due is None or due / 1000.0 >= t_end:
+                    return
             item = self.get(min(0.05, quiet))
             if item is not None:
                 last = time.monotonic()

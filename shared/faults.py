@@ -533,6 +533,15 @@ class ReceivingLinks:
                     nxt = d
             return nxt
 
+    def next_due_ms(self) -> float | None:
+        """When (ms, ``time.monotonic`` scale) the links in milliseconds next deliver something
+        they hold, or None if they hold nothing."""
+        with self.lock:
+            dues = [rx.link.next_due for rx in self._links.values()
+                    if rx.rule is not None and not rx.manual and rx.link.faults.unit == "ms" and rx.link.pending]
+            dues = [d for d in dues if d is not None]
+            return min(dues) if dues else None
+
     def snapshot(self) -> list[dict[str, Any]]:
         """The counters of every link, sorted by key (one consistent instant)."""
         with self.lock:

@@ -238,7 +238,7 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
     # here), the fault configuration (applied where each node receives; the recorder never is)
     common = ["--run", run, *(["--zenoh-config", str(cfg.zenoh_config), "--zenoh-mode", "peer"] if cfg.zenoh_config
                               else []),
-              *(["--faults", cfg.faults] if cfg.faults else [])]
+              *(["--faults", cfg.faults] if cfg.faults is not None else [])]
     connect = ["--zenoh-listen", f"{proto}/127.0.0.1:0", "--zenoh-connect", endpoint]
     model = ["--model", cfg.model, "--seed", str(cfg.seed), "--steps", str(cfg.steps), "--episodes",
              str(cfg.episodes)]

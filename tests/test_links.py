@@ -448,3 +448,16 @@ def test_a_follower_never_believes_a_broadcast_from_a_later_tick_of_an_earlier_f
     assert not newer({"episode": 7, "tick": 12}, 7, 5, held)  # from the old flight
     assert not newer({"episode": 7, "tick": 3}, 7, 5, held) and not newer({"episode": 7, "tick": 2}, 7, 5, held)
     assert not newer({"episode": 6, "tick": 5}, 7, 5, held)  # another episode
+
+
+def test_swarm_up_with_an_empty_faults_flies_without_faults_whatever_the_environment_says(tmp_path):
+    """`--faults ''` asks for no faults: the launcher checked it so, but passed nothing on, and its
+    nodes read FLOCK_FAULTS instead (a bad one killed the leader, a good one was applied)."""
+    env = {**os.environ, "FLOCK_FAULTS": "seed = -1"}
+    r = subprocess.run([sys.executable, "-m", "swarm_cli.main", "up", "--faults", "", "--episodes", "1", "--followers",
+                        "1", "--planner-agents", "0", "--no-recorder", "--no-evaluator", "--out", str(tmp_path),
+                        "--json"], capture_output=True, text=True, timeout=180, env=env, cwd=REPO)
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads(r.stdout)
+    assert set(s["exit_codes"].values()) == {0} and s["leader"]["episodes"] == 1
+    assert all(not row["rule"] for n in s["node_summaries"].values() if n for row in n.get("links", []))

@@ -178,3 +178,51 @@ def test_a_node_stopped_by_an_error_before_its_close_still_lets_its_process_exit
         p.communicate()
         raise AssertionError("the process did not end after its node was abandoned") from None
     assert p.returncode == 3 and out.strip() == "abandoned 1", err[-2000:]
+
+
+def test_drain_waits_for_what_a_link_in_milliseconds_still_holds(tmp_path):
+    """A node ending on 'done' drains its inbox: past the 0.3 s of quiet it goes on while a link in
+    milliseconds holds something due within the drain's limit (transitions delayed 800 ms reached a
+    planner never before)."""
+    cfg = tmp_path / "faults.toml"
+    cfg.write_text('seed = 1\n[[link]]\nkey = "flock/*/eval/gamma"\nlatency = 800\nunit = "ms"\n')
+    args = argparse.Namespace(run=RUN, node="drainer", zenoh_mode=None, zenoh_listen="tcp/127.0.0.1:0",
+                              zenoh_connect=None, zenoh_config=None, faults=str(cfg), wire=None)
+    n = Node(args, "evaluator")
+    try:
+        key = n.keys.gamma
+        msg = {"node": "evaluator", "episode": 3, "gamma_ave": 1.0, "sigma": 0.0, "n": 2}
+        n.links.offer(key, msg, ("gamma", msg, key))
+        assert n.links.next_due_ms() is not None
+        t0 = time.monotonic()
+        got = list(n.drain(quiet=0.3, limit=3.0))
+        assert [g[1]["episode"] for g in got] == [3] and 0.7 < time.monotonic() - t0 < 2.5
+        assert n.links.next_due_ms() is None
+        n.links.offer(key, msg, ("gamma", msg, key))  # due after the limit: the drain does not wait for it
+        t0 = time.monotonic()
+        assert list(n.drain(quiet=0.1, limit=0.5)) == [] and time.monotonic() - t0 < 0.7
+    finally:
+        n.close()
+
+
+def test_a_repeated_clock_message_is_acted_on_once_and_a_later_announcement_again(monkeypatch):
+    """A duplicating link (or network) hands the same 'start' over twice within a unit: the planner
+    planned and the evaluator measured that episode twice. The copy is dropped and counted; the same
+    announcement a while later (a leader restarted with --resume flies its episode again) is not."""
+    import nodes.common as common
+
+    monkeypatch.setattr(common, "CLOCK_REPEAT_S", 0.2)
+    n = _node("clocked")
+    try:
+        start = {"episode": 4, "tick": 0, "phase": "start", "episodes": 9, "steps": 30, "followers": 1}
+        end = {**start, "phase": "end", "tick": 30}
+        key = n.keys.clock
+        for m in (start, start, end, start):
+            n._deliver(("clock", m, key))
+        got = [n.inbox.get_nowait()[1]["phase"] for _ in range(n.inbox.qsize())]
+        assert got == ["start", "end"] and n.counters["clock_repeats_ignored"] == 2
+        time.sleep(0.25)
+        n._deliver(("clock", start, key))
+        assert n.inbox.get_nowait()[1] == start and n.counters["clock_repeats_ignored"] == 2
+    finally:
+        n.close()
