@@ -195,17 +195,38 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(out) + "\n"
 
 
+def _list_of(kind, what: str, ok):
+    """An argparse type: comma-separated values of ``kind`` that each pass ``ok``."""
+    def parse(text: str) -> list:
+        try:
+            values = [kind(x) for x in text.split(",")]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected {what}, comma-separated") from None
+        if not values or not all(ok(v) for v in values):
+            raise argparse.ArgumentTypeError(f"{text!r}: expected {what}, comma-separated")
+        return values
+    return parse
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--qdp", required=True, help="QDP policy file of Experiment I (F_DP(6) is taken from it).")
     ap.add_argument("--learned", required=True, help="Learned policy (Q-table file), e.g. F_Q(var) of Experiment I.")
-    ap.add_argument("--losses", default="0,0.1,0.2,0.3,0.5")
-    ap.add_argument("--latencies", default="0,1,2,5")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--losses", type=_list_of(float, "loss probabilities in [0, 1)", lambda v: 0 <= v < 1),
+                    default="0,0.1,0.2,0.3,0.5",
+                    help="Loss probabilities of the grid, comma-separated (default: %(default)s).")
+    ap.add_argument("--latencies", type=_list_of(int, "latencies in ticks >= 0", lambda v: v >= 0),
+                    default="0,1,2,5", help="Latencies of the grid in ticks, comma-separated (default: %(default)s).")
+    ap.add_argument("--seed", type=int, default=0, help="Seed of the loss draws (default: %(default)s).")
     a = ap.parse_args(argv)
+    from swarm_cli.storage import PolicyFileError, load_policy
 
-    rows = run_grid(a.qdp, a.learned, [float(x) for x in a.losses.split(",")],
-                    [int(x) for x in a.latencies.split(",")], a.seed)
+    for address in (f"{a.qdp}:6", a.learned):  # before the evaluator is built: a mistake is one line
+        try:
+            load_policy(address)
+        except PolicyFileError as exc:
+            ap.error(str(exc))
+    rows = run_grid(a.qdp, a.learned, a.losses, a.latencies, a.seed)
     print(markdown(rows), end="")
     print(json.dumps({"rows": rows}))
     return 0

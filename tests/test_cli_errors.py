@@ -302,3 +302,14 @@ def test_analyze_of_a_recording_with_no_message_is_an_error(content, why, tmp_pa
     assert r.returncode == 1 and "Traceback" not in r.stderr
     assert f"no message could be read from {path}" in r.stderr and why in r.stderr
     assert json.loads(r.stdout)["messages"] == 0
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--qdp", "none.npz", "--learned", "none2.npz"], "no such policy file: none.npz"),
+    (["--qdp", "x", "--learned", "y", "--latencies", "1.5"], "expected latencies in ticks >= 0"),
+    (["--qdp", "x", "--learned", "y", "--losses", "1"], "expected loss probabilities in [0, 1)"),
+])
+def test_the_exp3_module_refuses_mistakes_in_one_line(args, words, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "evaluation.exp3", *args], capture_output=True, text=True, timeout=120,
+                       cwd=tmp_path)
+    assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr, r.stderr
