@@ -234,7 +234,7 @@ def compare(policies, baseline, model_name, confidence, markdown, csv_path, forc
     model = build_model(model_name, substeps)
     try:
         base = load_policy(baseline)
-        pols = [p for addr in policies for p in load_policies(addr)]
+        pols = _labelled(base, [(addr, p) for addr in policies for p in load_policies(addr)])
         for path in filter(None, (markdown, csv_path)):
             check_writable(path, force)  # before the flying, not after it
     except PolicyFileError as exc:
@@ -242,11 +242,11 @@ def compare(policies, baseline, model_name, confidence, markdown, csv_path, forc
     ev = make_evaluator(model, eval_seed, trajectories, steps, start)
     g_base = ev.gamma(base.actions)
     two, paired, summaries = [], [], {base.name: g_base}
-    for pol in pols:
+    for label, pol in pols:
         gam = ev.gamma(pol.actions)
-        summaries[pol.name] = gam
-        two.extend(two_sample_rows(pol.name, gam, g_base, confidence=confidence))
-        paired.extend(paired_rows(pol.name, gam, g_base, confidence=confidence))
+        summaries[label] = gam
+        two.extend(two_sample_rows(label, gam, g_base, confidence=confidence))
+        paired.extend(paired_rows(label, gam, g_base, confidence=confidence))
     say_text(as_json, f"Γ in {model.name} ({ev.evalset.n} trajectories × {ev.evalset.steps} steps):")
     for name, gam in summaries.items():
         say_text(as_json, f"  {name:>24s}  Γ_Ave {gam.mean():9.4f}  σ {gam.std(ddof=1):9.4f}"
@@ -268,6 +268,24 @@ def compare(policies, baseline, model_name, confidence, markdown, csv_path, forc
                    "gamma": {k: {"gamma_ave": float(v.mean()), "sigma": float(v.std(ddof=1)), "n": int(v.size)}
                              for k, v in summaries.items()},
                    "two_sample": [r.to_dict() for r in two], "paired": [r.to_dict() for r in paired]})
+
+
+def _labelled(base, pols: list) -> list:
+    """(label, policy) for each (address, policy): its name, or, where two would share one (two
+    `swarm train` runs of the same α are both F_Q(var)), the name with the address it came from
+    (and a count, should the same address be given twice)."""
+    from collections import Counter
+
+    names = Counter([base.name, *(p.name for _, p in pols)])
+    out, used = [], {base.name}
+    for addr, p in pols:
+        label = p.name if names[p.name] == 1 else f"{p.name} [{addr}]"
+        k, unique = 2, label
+        while unique in used:
+            unique, k = f"{label} #{k}", k + 1
+        used.add(unique)
+        out.append((unique, p))
+    return out
 
 
 @main.command()

@@ -313,3 +313,27 @@ def test_the_exp3_module_refuses_mistakes_in_one_line(args, words, tmp_path):
     r = subprocess.run([sys.executable, "-m", "evaluation.exp3", *args], capture_output=True, text=True, timeout=120,
                        cwd=tmp_path)
     assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_compare_keeps_two_policies_of_one_name_apart(tmp_path):
+    """Two runs of one learner share a name (F_Q(var)): compare listed one of them only, and its
+    t-test rows could not be told apart. Each policy named twice now carries its address."""
+    import json
+
+    import numpy as np
+
+    from swarm.grid import STATE_SHAPE
+    from swarm_cli.storage import save_policies
+
+    pol = _policy(tmp_path)
+    (tmp_path / "b").mkdir()
+    other = save_policies(tmp_path / "b" / "p.npz", [np.ones(STATE_SHAPE, np.uint8)] * 2, [1, 2], {"kind": "qdp"})
+    r = subprocess.run([sys.executable, "-m", "swarm_cli.main", "compare", f"{pol}:1", f"{other}:1", f"{pol}:1",
+                        "--baseline", f"{pol}:2", "--trajectories", "5", "--steps", "5", "--json"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    labels = [row["policy"] for row in out["two_sample"] if row["hypothesis"] == "H1"]
+    assert len(labels) == 3 and len(set(labels)) == 3 and set(out["gamma"]) == {out["baseline"], *labels}
+    assert labels[0].endswith(f"[{pol}:1]") and labels[1].endswith(f"[{other}:1]") and labels[2].endswith("#2")
+    assert [row["test"] for row in out["paired"]] == ["paired"] * 6
