@@ -30,6 +30,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from swarm.cost import g as cost_g  # noqa: E402
 from swarm.grid import N_ACT, ROLL_STEP, ROLL_VALUES, X_HALF  # noqa: E402
@@ -364,6 +365,7 @@ def learning_curve_figure(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], o
         ax.axhline(benchmark, color="k", ls="--", lw=1.0,
                    label=f"{benchmark_label} = {benchmark:.3f}")
     ax.set_xlabel("episode [–]")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # episodes are whole numbers
     ax.set_ylabel(GAMMA_LABEL)
     ax.set_title(title)
     ax.grid(alpha=0.3)

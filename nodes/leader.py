@@ -34,8 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common(p, "leader")
     add_model_args(p)
     p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep",
-                   help="lockstep: as fast as the followers allow; realtime: one tick per second / --speed.")
-    p.add_argument("--speed", type=float, default=1.0, help="Real-time speed factor (ticks per second).")
+                   help="lockstep: as fast as the followers allow; realtime: --speed ticks per second.")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="Real-time speed factor: --clock realtime flies --speed ticks per second.")
     p.add_argument("--deadline", type=float, default=2.0,
                    help="Lockstep: the longest a tick waits for the followers' acknowledgements [s].")
     p.add_argument("--max-rate", type=float, default=0.0,

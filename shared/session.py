@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -104,6 +105,18 @@ def build_config(spec: SessionSpec) -> zenoh.Config:
     return c
 
 
+def zenoh_error_text(exc: BaseException, limit: int = 300) -> str:
+    """Zenoh's error in a line a user can read: the ``message: "..."`` of a deserialisation error
+    (which otherwise quotes the whole file and Zenoh's source location), else the first line,
+    without the source location, at most ``limit`` characters."""
+    text = str(exc)
+    m = re.search(r'message: "((?:[^"\\]|\\.)*)"', text)
+    if m:
+        text = m.group(1).replace('\\"', '"')
+    text = re.sub(r"\s+at \S+\.rs:\d+(:\d+)?", "", text.splitlines()[0] if text else "").strip()
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
 def config_protocol(path: str | Path) -> str:
     """The protocol (``tcp``, ``tls``, ``quic``, ...) of the first listen endpoint of a Zenoh
     config file, or of its first connect endpoint; ``tcp`` if it names none. Raises ValueError
@@ -111,7 +124,7 @@ def config_protocol(path: str | Path) -> str:
     try:
         c = zenoh.Config.from_file(str(path))
     except Exception as exc:  # zenoh raises its own ZError
-        raise ValueError(f"zenoh cannot read the config file {path}: {exc}") from None
+        raise ValueError(f"zenoh cannot read the config file {path}: {zenoh_error_text(exc)}") from None
     for section in ("listen/endpoints", "connect/endpoints"):
         v = json.loads(c.get_json(section) or "null")
         if isinstance(v, dict):  # per-mode endpoints: {"peer": [...], "router": [...]}

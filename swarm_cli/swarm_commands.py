@@ -17,7 +17,7 @@ ROLES = ("leader", "follower", "planner", "evaluator", "recorder", "router")
 
 @click.command(context_settings={"ignore_unknown_options": True, "allow_extra_args": True,
                                 "help_option_names": []})
-@click.argument("role", required=False, type=click.Choice([*ROLES, "-h", "--help"]), metavar="ROLE")
+@click.argument("role", required=False, metavar="ROLE")
 @click.argument("node_args", nargs=-1, type=click.UNPROCESSED)
 @click.pass_context
 def node(ctx, role, node_args):
@@ -29,6 +29,8 @@ def node(ctx, role, node_args):
         click.echo(ctx.get_help())
         click.echo(f"\nRoles: {', '.join(ROLES)}.")
         ctx.exit(0 if role else 2)
+    if role not in ROLES:
+        raise click.BadParameter(f"{role!r} is not a role; roles: {', '.join(ROLES)}", param_hint="ROLE")
 
     import zenoh
 
@@ -38,6 +40,7 @@ def node(ctx, role, node_args):
     mod.add_arguments(parser)
     args = parser.parse_args(list(node_args))
     from nodes.common import abandon_open_nodes
+    from shared.session import zenoh_error_text
 
     try:
         code = mod.run_from_args(args)
@@ -47,7 +50,7 @@ def node(ctx, role, node_args):
         abandon_open_nodes()
         if os.environ.get("FLOCK_DEBUG"):
             raise
-        what = f"Zenoh: {exc}" if isinstance(exc, zenoh.ZError) else str(exc)
+        what = f"Zenoh: {zenoh_error_text(exc)}" if isinstance(exc, zenoh.ZError) else str(exc)
         print(f"swarm node {role}: error: {what}", file=sys.stderr)
         sys.exit(2)
     except BaseException:
@@ -85,9 +88,10 @@ class _NodeHelp(argparse.RawDescriptionHelpFormatter):
               help="Each episode waits for the planner's pass after the previous one (Algorithm 2's order); by "
                    "default the planner runs concurrently and may skip episodes when it falls behind.")
 @click.option("--clock", type=click.Choice(["lockstep", "realtime"]), default="lockstep", show_default=True,
-              help="lockstep: as fast as the followers allow; realtime: one tick per second x --speed.")
+              help="lockstep: as fast as the followers allow; realtime: --speed ticks per second (one tick per second "
+                   "times --speed).")
 @click.option("--speed", type=FiniteRange(0, min_open=True), default=1.0, show_default=True,
-              help="Real-time speed factor.")
+              help="Real-time speed factor: --clock realtime flies --speed ticks per second.")
 @click.option("--stride", type=click.IntRange(1), default=1, show_default=True, help="Evaluate every STRIDE episodes.")
 @click.option("--baseline", default=None, help="Policy the final table is t-tested against, e.g. qdp_M1.npz:6.")
 @click.option("--run", "run_id", default="", help="Run id (default: random).")

@@ -337,3 +337,15 @@ def test_compare_keeps_two_policies_of_one_name_apart(tmp_path):
     assert len(labels) == 3 and len(set(labels)) == 3 and set(out["gamma"]) == {out["baseline"], *labels}
     assert labels[0].endswith(f"[{pol}:1]") and labels[1].endswith(f"[{other}:1]") and labels[2].endswith("#2")
     assert [row["test"] for row in out["paired"]] == ["paired"] * 6
+
+
+def test_a_zenoh_config_zenoh_cannot_read_is_named_in_a_short_line(tmp_path):
+    """Zenoh's own message quotes the whole file and its Rust source location: the user gets the
+    reason alone (tested on a fault configuration given as a Zenoh configuration)."""
+    cfg = tmp_path / "faults.toml"
+    cfg.write_text('[[link]]\nlink = "follower->leader"\nloss = 0.5\n' + "# padding\n" * 200)
+    r = subprocess.run([sys.executable, "-m", "swarm_cli.main", "up", "--zenoh-config", str(cfg), "--episodes", "1",
+                        "--out", str(tmp_path / "runs")], capture_output=True, text=True, timeout=120)
+    line = r.stderr.strip().splitlines()[-1]
+    assert r.returncode == 2 and "unknown field `link`" in line and len(line) < 500, r.stderr
+    assert ".rs:" not in r.stderr and "padding" not in r.stderr and not (tmp_path / "runs").exists()
