@@ -23,12 +23,15 @@ import numpy as np
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--episodes", type=int, default=60)
-    ap.add_argument("--planner-agents", type=int, default=50_000)
-    ap.add_argument("--followers", type=int, default=5)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=Path("results/equivalence"))
+    head, body = __doc__.split("\n\n")[:2]
+    ap = argparse.ArgumentParser(description=f"{head} {body}".replace("\n", " "),
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--episodes", type=int, default=60, help="Episodes of each run.")
+    ap.add_argument("--planner-agents", type=int, default=50_000, help="Planner agents per episode in both runs.")
+    ap.add_argument("--followers", type=int, default=5, help="On-line followers: follower processes of the swarm.")
+    ap.add_argument("--seed", type=int, default=0, help="Seed of both runs.")
+    ap.add_argument("--out", type=Path, default=Path("results/equivalence"),
+                    help="Folder for the curves (PNG), the tables and the runs.")
     ap.add_argument("--concurrent", dest="plan_barrier", action="store_false",
                     help="Let the swarm's planner run concurrently (it may skip episodes) instead of in "
                          "Algorithm 2's order.")

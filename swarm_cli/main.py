@@ -537,7 +537,7 @@ FIGURES = ("roll", "successors", "cost", "trajectory", "qdp")
 @main.command()
 @click.argument("figures", nargs=-1, type=click.Choice(FIGURES + ("all",)))
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("figures"),
-              show_default=True, help="Directory for the PNG files.")
+              show_default=True, help="Directory for the PNG files (figures of the same names there are redrawn).")
 @click.option("--model", "model_name", default="M1", show_default=True, help=MODEL_HELP)
 @click.option("--qdp", "qdp_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="QDP file (from `swarm qdp`): its Γ curve for Figure 4.5.")

@@ -245,7 +245,7 @@ def clean(remove_all, as_json):
 @click.command()
 @click.argument("recording", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Write learning-curve and trajectory plots (PNG) here.")
+              help="Write learning-curve and trajectory plots (PNG) here; plots of the same names there are redrawn.")
 @click.option("--json", "as_json", is_flag=True,
               help="Print the analysis as JSON, alone on standard output (the report goes to standard error).")
 def analyze(recording, out_dir, as_json):
