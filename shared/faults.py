@@ -343,8 +343,28 @@ def parse_config(data: dict[str, Any]) -> FaultConfig:
             raise ValueError(f"[[link]] #{i}: key {pattern!r} matches no message key of a swarm; keys are "
                              f"flock/<run>/ followed by one of {', '.join(DATA_KEYS)} (liveliness tokens are never "
                              "faulted)")
+        twin = next((j for j, r in enumerate(rules) if (r.pattern, r.receiver) == (pattern, receiver)), None)
+        if twin is not None:
+            raise ValueError(f"[[link]] #{i} ({sel}) can never apply: [[link]] #{twin} names the same links, and the "
+                             "first rule that matches a link is the one that applies")
         rules.append(FaultRule(pattern, faults, receiver, sel))
     return FaultConfig(seed=seed, rules=tuple(rules))
+
+
+def unmatched_receivers(config: FaultConfig, nodes: dict[str, str]) -> list[str]:
+    """The rules of ``config`` whose ``receiver`` is neither a role (:data:`RECEIVER_ROLES`) nor a
+    glob that matches the name of one of ``nodes`` (name → role, the nodes a fault may apply at):
+    as written they can apply at no node of that swarm (a misspelt name, a follower it does not
+    have), so nothing would be injected. A role is always accepted: a configuration may be written
+    for swarms with or without, say, a planner."""
+    out = []
+    for i, r in enumerate(config.rules):
+        if r.receiver is None or r.receiver in RECEIVER_ROLES:
+            continue
+        if not any(fnmatch.fnmatchcase(name, r.receiver) for name in nodes):
+            out.append(f"[[link]] #{i} ({r.label}): receiver {r.receiver!r} is no node of this swarm "
+                       f"({', '.join(sorted(nodes))}) and no role of one")
+    return out
 
 
 def load_config(source: str | Path | None = None) -> FaultConfig:

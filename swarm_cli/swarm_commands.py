@@ -150,10 +150,15 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
             load_policy(baseline)
     except (ValueError, PolicyFileError) as exc:
         raise click.BadParameter(str(exc)) from None
-    from shared.faults import load_config
+    from shared.faults import load_config, unmatched_receivers
 
     try:
-        load_config(faults)  # --faults, or FLOCK_FAULTS, which every node inherits
+        fault_cfg = load_config(faults)  # --faults, or FLOCK_FAULTS, which every node inherits
+        receivers = {"leader": "leader", **{f"follower-{i}": "follower" for i in range(followers)},
+                     **({"planner": "planner"} if planner_agents > 0 else {}),
+                     **({} if no_evaluator else {"evaluator": "evaluator"})}
+        if unmatched := unmatched_receivers(fault_cfg, receivers):
+            raise ValueError("; ".join(unmatched))
     except (ValueError, OSError) as exc:
         raise click.BadParameter(f"{exc}", param_hint="--faults" if faults else "FLOCK_FAULTS") from None
     if wire is None and (os.environ.get("FLOCK_WIRE") or "binary") not in ("binary", "json"):

@@ -168,8 +168,31 @@ def test_a_link_delayed_in_ticks_is_told_from_one_in_ms_or_a_lossy_one():
     ('[[link]]\nlink = "leader->follower"\nlatency = 1e7', "latency must be in [0, 1e+06]"),
     ('[[link]]\nkey = "flock/*/follower/$*/ack"', "wildcards are whole segments"),
     ('[[link]]\nkey = "flock/*/follower/zz*/ack"', "wildcards are whole segments"),
+    # a second rule for exactly the links of an earlier one is shadowed by it: the first that matches applies
+    ('[[link]]\nlink = "follower->leader"\nloss = 0.1\n[[link]]\nlink = "follower->leader"\nloss = 0.5',
+     "[[link]] #1 (follower->leader) can never apply: [[link]] #0 names the same links"),
+    ('[[link]]\nkey = "flock/*/clock"\nreceiver = "f1"\nloss = 0.1\n[[link]]\nkey = "flock/*/clock"\n'
+     'receiver = "f1"\nduplicate = 0.5', "#1 (flock/*/clock) can never apply"),
 ])
 def test_settings_that_would_do_nothing_or_never_match_are_refused(text, words):
     with pytest.raises(ValueError) as exc:
         load_config(text)
     assert words in str(exc.value)
+
+
+def test_a_receiver_that_is_no_node_of_the_swarm_is_named():
+    """A misspelt node name, or a follower the swarm does not have, would inject nothing: swarm up
+    refuses such a rule (``unmatched_receivers``); roles are always accepted, and so are the same
+    links at two receivers, or a clean rule that exempts some links from a later one."""
+    from shared.faults import unmatched_receivers
+
+    nodes = {"leader": "leader", "follower-0": "follower", "follower-1": "follower", "evaluator": "evaluator"}
+    cfg = load_config('[[link]]\nkey = "flock/*/clock"\nreceiver = "folower-*"\nloss = 0.1\n'
+                      '[[link]]\nkey = "flock/*/clock"\nreceiver = "follower-1*"\nloss = 0.1\n'
+                      '[[link]]\nkey = "flock/*/clock"\nreceiver = "follower-7"\nloss = 0.1\n'
+                      '[[link]]\nkey = "flock/*/clock"\nreceiver = "planner"\nloss = 0.1\n'
+                      '[[link]]\nkey = "flock/*/eval/gamma"\n'
+                      '[[link]]\nlink = "evaluator->leader"\nloss = 0.2')
+    bad = unmatched_receivers(cfg, nodes)
+    assert len(bad) == 2 and "#0" in bad[0] and "'folower-*'" in bad[0] and "#2" in bad[1]
+    assert unmatched_receivers(load_config(""), nodes) == []
