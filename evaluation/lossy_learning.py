@@ -7,8 +7,10 @@ processes, and each batch receives the leader's broadcast through its own seeded
 leader (:func:`swarm.staleness.believe`: hold the newest broadcast, or dead-reckon it) and
 learns from its own, true, state. This is the code path of ``nodes/follower.py``
 (:class:`swarm.lockstep.FollowerBatch`, the same link and belief), so with a clean link it is
-the in-process trainer's Q-flocking, and with a lossy one it is what the emulator's followers
-learn, tick for tick, without the cost of one message per UAV and tick.
+the in-process trainer's Q-flocking, and with a lossy one it is the same kind of learning as the
+emulator's followers', without the cost of one message per UAV and tick. The loss draws are
+not the emulator's, draw for draw: a link here is named ``leader->follower-g`` where a node's
+is ``leader/state@<node>``, and the draws are seeded by the link's name.
 
 As in the node, the first broadcast of an episode is always known (it is where the episode
 starts), and the cost and the TD update always use the follower's true state relative to the
