@@ -37,8 +37,7 @@ LINKS_PERIOD = 1.0
 PARENT_ENV = "FLOCK_PARENT_PID"
 """Set by `swarm up` for its nodes: the launcher's pid (a node stops once its parent is another)."""
 PARENT_POLL = 0.5
-CLOCK_REPEAT_S = 1.0
-"""A clock message equal to one delivered less than this long ago [s] is a copy (Node._deliver)."""
+
 """Seconds between two publications of a node's link counters (and one more at the end)."""
 LEADER_GRACE = float(os.environ.get("FLOCK_LEADER_GRACE", "3.0"))
 """A node whose clock link is faulted (so that the leader's 'done' may never arrive) stops
@@ -128,8 +127,12 @@ class Node:
         self._pubs: dict[str, Any] = {}
         self._status_pub = self.session.declare_publisher(self.keys.status(self.name), **PUB_QOS)
         self._direct: dict[str, Callable[[dict, str], None]] = {}
-        self._clock_seen: dict[tuple[int, int, str], float] = {}
+        self._clock_seen: dict[tuple[int, int, str], int] = {}
+        """Clock messages delivered: (episode, tick, phase) → leaders gone by then."""
         self._clock_lock = threading.Lock()
+        self._leaders_gone = 0
+        """Leader liveliness tokens seen to go (watched once the node subscribes to the clock)."""
+        self._counting_leaders = False
         self.links = ReceivingLinks(self.faults, self.name, role, self.keys.base, self._deliver)
         """The receiving end of every link of this node (faults and counters)."""
         self._links_pub = self.session.declare_publisher(self.keys.links(self.name), **PUB_QOS)
@@ -219,6 +222,8 @@ class Node:
         tag = tag or schema
         if handler is not None:
             self._direct[tag] = handler
+        if schema == "clock":
+            self._count_leaders_gone()
 
         def cb(sample) -> None:
             msg = self._decode(sample, schema)
@@ -239,20 +244,22 @@ class Node:
     def _deliver(self, item: tuple[str, dict, str]) -> None:
         """A received message, past its link: to its handler (:meth:`subscribe`) or the inbox.
 
-        A clock message equal to one delivered less than :data:`CLOCK_REPEAT_S` ago (episode, tick
-        and phase) is a copy (a duplicating link's, or the network's) and is dropped, counted as
-        ``clock_repeats_ignored``: acting on it twice would plan or evaluate an episode twice. A
-        leader restarted with --resume announces its episode again only seconds later, and that
-        is acted on."""
+        A clock message equal (episode, tick, phase) to one already delivered, with no leader
+        having left since, is a copy (a duplicating link's, or the network's) and is dropped,
+        counted as ``clock_repeats_ignored``: acting on it twice would plan or evaluate an episode
+        twice. A leader restarted with --resume announces its interrupted episode again, after
+        the crashed leader's liveliness token has gone, and that announcement is delivered."""
         if item[0] == "clock":
             m = item[1]
-            ident, now = (m["episode"], m["tick"], m["phase"]), time.monotonic()
+            ident = (m["episode"], m["tick"], m["phase"])
             with self._clock_lock:
-                seen = self._clock_seen.get(ident)
-                self._clock_seen[ident] = now if seen is None or now - seen >= CLOCK_REPEAT_S else seen
-                if len(self._clock_seen) > 64:
-                    self._clock_seen = {k: t for k, t in self._clock_seen.items() if now - t < CLOCK_REPEAT_S}
-            if seen is not None and now - seen < CLOCK_REPEAT_S:
+                gone = self._leaders_gone
+                repeat = self._clock_seen.get(ident) == gone
+                self._clock_seen[ident] = gone
+                if len(self._clock_seen) > 64:  # the last episodes' messages are enough to see copies
+                    newest = max(e for e, _, _ in self._clock_seen)
+                    self._clock_seen = {k: v for k, v in self._clock_seen.items() if k[0] >= newest - 4}
+            if repeat:
                 self.counters["clock_repeats_ignored"] += 1
                 return
         handler = self._direct.get(item[0])
@@ -292,6 +299,19 @@ class Node:
                     return
 
         threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+    def _count_leaders_gone(self) -> None:
+        """Count the leader tokens that go (a crash, or the end), for :meth:`_deliver`'s copies."""
+        if self._counting_leaders:
+            return
+        self._counting_leaders = True
+
+        def on_change(alive: set[str], name: str, kind: str, key: str) -> None:
+            if not kind.endswith("PUT"):
+                with self._clock_lock:
+                    self._leaders_gone += 1
+
+        self._track_alive("leader", on_change)
 
     def _watch_leader(self) -> None:
         """With the clock link faulted, the leader's 'done' may be lost: note when the leader

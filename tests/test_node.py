@@ -205,15 +205,19 @@ def test_drain_waits_for_what_a_link_in_milliseconds_still_holds(tmp_path):
         n.close()
 
 
-def test_a_repeated_clock_message_is_acted_on_once_and_a_later_announcement_again(monkeypatch):
-    """A duplicating link (or network) hands the same 'start' over twice within a unit: the planner
-    planned and the evaluator measured that episode twice. The copy is dropped and counted; the same
-    announcement a while later (a leader restarted with --resume flies its episode again) is not."""
-    import nodes.common as common
+def test_a_repeated_clock_message_is_acted_on_once_until_a_leader_has_left():
+    """A duplicating link (or network) hands the same 'start' over twice: the planner planned and
+    the evaluator measured that episode twice. The copy is dropped and counted. Once a leader's
+    liveliness token has gone (a crash), the same announcement is delivered again: a leader
+    restarted with --resume flies its interrupted episode again, and that start is acted on."""
+    from shared.session import free_port
 
-    monkeypatch.setattr(common, "CLOCK_REPEAT_S", 0.2)
-    n = _node("clocked")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    n = Node(argparse.Namespace(run=RUN, node="clocked", zenoh_mode=None, zenoh_listen=ep, zenoh_connect=None,
+                                zenoh_config=None, faults=None, wire=None), "evaluator")
+    lead = None
     try:
+        n.subscribe(n.keys.clock, "clock")
         start = {"episode": 4, "tick": 0, "phase": "start", "episodes": 9, "steps": 30, "followers": 1}
         end = {**start, "phase": "end", "tick": 30}
         key = n.keys.clock
@@ -221,8 +225,20 @@ def test_a_repeated_clock_message_is_acted_on_once_and_a_later_announcement_agai
             n._deliver(("clock", m, key))
         got = [n.inbox.get_nowait()[1]["phase"] for _ in range(n.inbox.qsize())]
         assert got == ["start", "end"] and n.counters["clock_repeats_ignored"] == 2
-        time.sleep(0.25)
+        lead = Node(argparse.Namespace(run=RUN, node="leader", zenoh_mode=None, zenoh_listen="tcp/127.0.0.1:0",
+                                       zenoh_connect=ep, zenoh_config=None, faults=None, wire=None), "leader")
+        lead.ready()
+        time.sleep(0.5)  # its token has reached the other session
+        n._deliver(("clock", start, key))  # a leader came, but none left: still a copy
+        assert n.counters["clock_repeats_ignored"] == 3
+        lead.close()
+        lead = None
+        assert _wait(lambda: n._leaders_gone == 1), "the leader's token was never seen to go"
         n._deliver(("clock", start, key))
-        assert n.inbox.get_nowait()[1] == start and n.counters["clock_repeats_ignored"] == 2
+        n._deliver(("clock", start, key))
+        got = [n.inbox.get_nowait()[1] for _ in range(n.inbox.qsize())]
+        assert got == [start] and n.counters["clock_repeats_ignored"] == 4
     finally:
         n.close()
+        if lead is not None:
+            lead.close()
