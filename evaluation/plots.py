@@ -265,15 +265,14 @@ def trajectory_figure(leader_xy, followers: Mapping[str, np.ndarray], out_path: 
     markers = ("o", "s", "D", "v", "P", "X", "^")
     fig, ax = plt.subplots(figsize=(7.0, 6.5))
     for i, (name, (xy, col)) in enumerate(paths.items()):
+        # each path's own mark, every marker_every steps, drawn on the line so that its legend entry shows it
         ax.plot(xy[:, 0], xy[:, 1], color=col, lw=1.3 if i == 0 else 1.1,
-                ls="-" if i == 0 else "--" if i == 1 else "-.", label=name, zorder=3 - (i > 0))
-        ax.plot(xy[::marker_every, 0], xy[::marker_every, 1], ls="none", marker=markers[i % 7],
-                ms=5, mfc="none", mec=col, zorder=4)
+                ls="-" if i == 0 else "--" if i == 1 else "-.", label=name, zorder=3 - (i > 0),
+                marker=markers[i % 7], markevery=marker_every, ms=5, mfc="none", mec=col)
         ax.plot(xy[0, 0], xy[0, 1], ls="none", marker="*", ms=13, color=col, mec="k", mew=0.6,
                 zorder=5)
     ax.plot([], [], ls="none", marker="*", ms=11, color="0.6", mec="k", mew=0.6, label="start")
-    ax.plot([], [], ls="none", marker="o", ms=5, mfc="none", mec="0.3",
-            label=f"every {marker_every * dt:g} s")
+    ax.plot([], [], ls="none", label=f"marks every {marker_every * dt:g} s")
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
