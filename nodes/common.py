@@ -27,18 +27,18 @@ from shared.messages import LINKS_PER_MESSAGE, WIRES, MessageError, decode, enco
 from shared.session import open_session, spec_from
 
 PUB_QOS = {"congestion_control": zenoh.CongestionControl.BLOCK}
-_OPEN: weakref.WeakSet = weakref.WeakSet()
-"""The nodes of this process whose session is open (:func:`abandon_open_nodes`)."""
 """Publishers block rather than drop when a subscriber falls behind: the emulated links are
 lossless unless faults are injected on purpose (Zenoh's default drops under congestion)."""
+_OPEN: weakref.WeakSet = weakref.WeakSet()
+"""The nodes of this process whose session is open (:func:`abandon_open_nodes`)."""
 FLUSH_TIMEOUT = 10.0
 """Longest wait [s] of a closing node for the recorders to have received all it sent."""
 LINKS_PERIOD = 1.0
+"""Seconds between two publications of a node's link counters (and one more at the end)."""
 PARENT_ENV = "FLOCK_PARENT_PID"
 """Set by `swarm up` for its nodes: the launcher's pid (a node stops once its parent is another)."""
 PARENT_POLL = 0.5
-
-"""Seconds between two publications of a node's link counters (and one more at the end)."""
+"""Seconds between two looks at the node's parent."""
 LEADER_GRACE = float(os.environ.get("FLOCK_LEADER_GRACE", "3.0"))
 """A node whose clock link is faulted (so that the leader's 'done' may never arrive) stops
 once the leader has been gone this long [s]."""
@@ -286,19 +286,7 @@ class Node:
             self.links.advance_tick(msg["episode"], msg["tick"])
 
     def _watch_parent(self, parent: int) -> None:
-        """A node that `swarm up` started stops, as on SIGTERM, once the launcher is gone: a
-        launcher killed (SIGKILL, an OOM kill) cannot stop its nodes, and they would fly on for
-        nobody. The nodes run in sessions of their own, so a terminal's signals never reach them."""
-
-        def watch() -> None:
-            while not self.stop.wait(PARENT_POLL):
-                if os.getppid() != parent:
-                    print(f"[{self.name}] the launcher (pid {parent}) is gone: stopping", file=sys.stderr, flush=True)
-                    self.counters["stopped_launcher_gone"] = 1
-                    self.stop.set()
-                    return
-
-        threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+        watch_parent(parent, self.stop, self.name, lambda: self.counters.update(stopped_launcher_gone=1))
 
     def _count_leaders_gone(self) -> None:
         """Count the leader tokens that go (a crash, or the end), for :meth:`_deliver`'s copies."""
@@ -430,6 +418,24 @@ class Node:
         self._subs.clear()
         self.token = None
         _OPEN.discard(self)
+
+
+def watch_parent(parent: int, stop: threading.Event, name: str, on_gone: Callable[[], None] | None = None) -> None:
+    """Set ``stop``, as SIGTERM would, once this process's parent is no longer ``parent``: a node
+    that `swarm up` started stops when the launcher is gone. A launcher killed (SIGKILL, an OOM
+    kill) cannot stop its nodes, and they would fly on for nobody; they run in sessions of their
+    own, so a terminal's signals never reach them (:data:`PARENT_ENV`)."""
+
+    def watch() -> None:
+        while not stop.wait(PARENT_POLL):
+            if os.getppid() != parent:
+                print(f"[{name}] the launcher (pid {parent}) is gone: stopping", file=sys.stderr, flush=True)
+                if on_gone is not None:
+                    on_gone()
+                stop.set()
+                return
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def abandon_open_nodes() -> int:

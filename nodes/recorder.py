@@ -44,6 +44,8 @@ from mcap.writer import CompressionType, Writer
 from shared.keys import Keys, check_node, check_run, node_of, schema_of
 from shared.messages import BINARY_MARK, SCHEMAS, MessageError, decode, encode
 
+from .common import PARENT_ENV, watch_parent
+
 CHUNK_SIZE = 32 * 1024
 """Bytes of messages per MCAP chunk: the most a crash can lose."""
 LIVELINESS_TOPIC = "_liveliness"
@@ -543,6 +545,8 @@ def run_from_args(args: argparse.Namespace) -> int:
             signal.signal(sig, lambda *_: stop.set())
         except ValueError:  # not the main thread
             pass
+    if os.environ.get(PARENT_ENV, "").isdigit():  # started by `swarm up`: stop (finishing the file) if it dies
+        watch_parent(int(os.environ[PARENT_ENV]), stop, node)
     session = open_session(spec)
     try:
         summary = run(run_id, out, session, node=node, duration=args.duration, stop=stop, linger=args.linger,

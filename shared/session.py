@@ -106,15 +106,23 @@ def build_config(spec: SessionSpec) -> zenoh.Config:
 
 
 def zenoh_error_text(exc: BaseException, limit: int = 300) -> str:
-    """Zenoh's error in a line a user can read: the ``message: "..."`` of a deserialisation error
-    (which otherwise quotes the whole file and Zenoh's source location), else the first line,
-    without the source location, at most ``limit`` characters."""
+    """Zenoh's error in a line a user can read, at most ``limit`` characters: the ``message: "..."``
+    (or ``msg: "..."``) of a deserialisation error, which otherwise quotes the whole file; the
+    ``= reason`` of a JSON5 syntax error, with the line and column it gives (``--> L:C``); else its
+    first line. Zenoh's Rust source location is left out."""
     text = str(exc)
-    m = re.search(r'message: "((?:[^"\\]|\\.)*)"', text)
+    m = re.search(r'\b(?:message|msg): "((?:[^"\\]|\\.)*)"', text)
     if m:
-        text = m.group(1).replace('\\"', '"')
-    text = re.sub(r"\s+at \S+\.rs:\d+(:\d+)?", "", text.splitlines()[0] if text else "").strip()
-    return text if len(text) <= limit else text[: limit - 1] + "…"
+        line = m.group(1).replace('\\"', '"')
+    else:
+        reason = re.search(r"^\s*= (.+)$", text, re.M)
+        where = re.search(r"-->\s*(\d+):(\d+)", text)
+        if reason:
+            line = reason.group(1) + (f" (line {where.group(1)}, column {where.group(2)})" if where else "")
+        else:
+            line = next((ln.strip() for ln in text.splitlines() if ln.strip()), type(exc).__name__)
+    line = re.sub(r"\s+at \S+\.rs:\d+(:\d+)?\.?", "", line).strip()
+    return line if len(line) <= limit else line[: limit - 1] + "…"
 
 
 def config_protocol(path: str | Path) -> str:

@@ -222,13 +222,16 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
 
 @click.command()
 @click.option("--all", "remove_all", is_flag=True,
-              help="Remove every flocking segment, those of live swarms and foreign files included.")
+              help="Remove every flocking segment, whatever its state: those that processes map (live swarms) "
+                   "and entries that are not regular files included.")
 @click.option("--json", "as_json", is_flag=True, help=JSON_HELP)
 def clean(remove_all, as_json):
     """Remove stale shared-memory Q-tables (/dev/shm/flocking-*): those no process maps whose
-    creator has died, and those with no readable header that no process maps and nothing has
-    touched for a minute. A table that any process still maps is kept (a crashed leader's
-    followers fly on into it, and a restarted leader resumes from it)."""
+    creator has died, and files with no readable header (a creator killed while making one, or
+    a foreign file of that name) that no process maps and nothing has touched for a minute. A
+    table that any process still maps is kept (a crashed leader's followers fly on into it, and
+    a restarted leader resumes from it); a process that holds one open without mapping it does
+    not keep it."""
     from shared.segments import clean_stale, list_segments, verdict
 
     before = list_segments()

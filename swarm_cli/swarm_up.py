@@ -316,7 +316,9 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
             try:
                 summary["final_table"] = str(_save_final(table, out, run, cfg))
             except OSError as exc:  # a full disk: the run's summary is still written (or printed) below
-                summary.setdefault("errors", []).append(f"cannot save the final table: {exc}")
+                summary.setdefault("errors", []).append(
+                    f"cannot save the final table to {out / 'final_q.npz'} ({exc}); the table goes with the run's "
+                    "shared memory")
             finally:
                 table.close()
                 table.unlink()
@@ -338,9 +340,7 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
         _write_atomic(out / "summary.json", strict_json.dumps(summary, indent=1))
     except OSError as exc:
         summary.setdefault("errors", []).append(f"cannot write {out / 'summary.json'}: {exc}")
-    for e in summary.get("errors", []):
-        say(f"  error: {e}")
-    return summary
+    return summary  # `swarm up` says its errors
 
 
 def _write_atomic(path: Path, text: str) -> None:

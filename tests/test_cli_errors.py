@@ -349,3 +349,19 @@ def test_a_zenoh_config_zenoh_cannot_read_is_named_in_a_short_line(tmp_path):
     line = r.stderr.strip().splitlines()[-1]
     assert r.returncode == 2 and "unknown field `link`" in line and len(line) < 500, r.stderr
     assert ".rs:" not in r.stderr and "padding" not in r.stderr and not (tmp_path / "runs").exists()
+
+
+def test_zenoh_error_text_keeps_the_reason_of_each_kind_of_error(tmp_path):
+    import zenoh
+
+    from shared.session import zenoh_error_text
+
+    (tmp_path / "cut.json5").write_text('{ mode: "peer",\n')
+    (tmp_path / "bad.json5").write_text('{ mode: "peer", nonsense: 3 }\n')
+    texts = []
+    for name in ("cut.json5", "bad.json5"):
+        with pytest.raises(zenoh.ZError) as exc:
+            zenoh.Config.from_file(str(tmp_path / name))
+        texts.append(zenoh_error_text(exc.value))
+    assert texts[0].startswith("expected identifier or string (line 2, column 1)"), texts
+    assert "nonsense" in texts[1] and all(".rs:" not in t and "\n" not in t for t in texts), texts

@@ -665,19 +665,27 @@ def test_swarm_up_stops_cleanly_on_repeated_signals(tmp_path):
 
 
 def test_the_nodes_of_a_killed_launcher_stop_and_leave_a_table_that_clean_removes(tmp_path):
-    """SIGKILL of `swarm up` itself (nothing can stop its nodes then): each node sees that its
-    launcher is gone and stops as on SIGTERM, within seconds; they used to fly on for nobody. The
-    table, whose creator was the launcher, is then mapped by no process, and `swarm clean` removes it."""
+    """SIGKILL of `swarm up` itself (nothing can stop its nodes then), just after its leader's
+    (so that no 'done' ever comes): each node sees that its launcher is gone and stops as on
+    SIGTERM, within seconds, the recorder too (it finishes its file); they used to fly on, or
+    wait, for nobody. The table, whose creator was the launcher, is then mapped by no process,
+    and `swarm clean` removes it."""
     run = f"lk{os.getpid()}"
-    up, lines = _up(run, tmp_path, "--episodes", "5000")
-    _wait(lambda: any("Γ_Ave" in ln for ln in lines), 120, "the first Γ")
-    nodes = procs_of(run)
-    assert len(nodes) >= 3, nodes  # leader, two followers, evaluator
-    _kill(up)
-    _wait(lambda: not procs_of(run), 30, "the nodes of the killed launcher to stop")
-    # the leader stops by itself; the others may see its 'done' before their own watch fires
-    assert "the launcher (pid" in (tmp_path / run / "leader.log").read_text()
-    assert clean_stale(prefix=f"flocking-{run}") == [f"flocking-{run}"]
+    try:
+        up, lines = _up(run, tmp_path, "--episodes", "5000", base=("--followers", "2", "--planner-agents", "0"))
+        _wait(lambda: any("Γ_Ave" in ln for ln in lines), 120, "the first Γ")
+        nodes = procs_of(run)
+        assert len(nodes) >= 4, nodes  # leader, two followers, evaluator, recorder
+        os.kill(pid_of(run, "leader"), signal.SIGKILL)
+        _kill(up)
+        _wait(lambda: not procs_of(run), 30, "the nodes of the killed launcher to stop")
+        for name in ("follower-0", "recorder"):
+            assert "the launcher (pid" in (tmp_path / run / f"{name}.log").read_text(), name
+        rec = analyze(tmp_path / run / f"{run}.mcap")
+        assert not rec["truncated"] and rec["messages"] > 0  # the recorder finished its file
+        assert clean_stale(prefix=f"flocking-{run}") == [f"flocking-{run}"]
+    finally:
+        _unlink(f"flocking-{run}")
 
 
 def test_signals_in_a_critical_section_are_held_and_raised_once(monkeypatch):
