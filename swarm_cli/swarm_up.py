@@ -278,6 +278,7 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
     stopped_by_user = False
     env = node_env(cfg, os.environ)
     table = None
+    listener: _Listener | None = None
     watched: dict[str, Any] = {"gammas": {}, "failed": None}
     signals = _Signals()  # Ctrl-C and SIGTERM stop the swarm cleanly
     signals.install()
@@ -299,8 +300,11 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
             signals.leave()
             if role == "leader":
                 time.sleep(0.5)
+                signals.enter()  # the launcher's own session, before the others: it hears the first Γ
+                listener = _Listener(run, endpoint, cfg)
+                signals.leave()
         say(f"swarm {run}: {len(procs)} processes; leader on {endpoint}; table {table_name}; logs in {out}")
-        _watch(run, endpoint, procs, cfg, say, env, watched)
+        _watch(procs, cfg, say, env, watched, listener)
         signals.enter()
     except KeyboardInterrupt:
         stopped_by_user = True
@@ -308,6 +312,8 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
     finally:
         signals.enter()  # the cleanup runs to its end
         _stop_all(procs, grace=5.0 if not stopped_by_user else 2.0)
+        if listener is not None:
+            listener.close()
         summary["pids"] = {p.name: p.popen.pid for p in procs}
         summary["exit_codes"] = {p.name: p.popen.returncode for p in procs}
         summary["restarts"] = {p.name: p.restarts for p in procs}
@@ -398,8 +404,59 @@ def curve_plot(curve: list[dict], baseline: dict | None, out: Path, run: str, cf
         return None
 
 
-def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say, env: dict[str, str],
-           watched: dict[str, Any]) -> None:
+class _Listener:
+    """The launcher's own Zenoh session, subscribed to Γ, the clock and the nodes' liveliness. It
+    is opened as soon as the leader is started, before the other nodes, so that it has joined
+    the swarm before the first Γ is published (opened after every node, it sometimes missed a
+    short run's live progress)."""
+
+    def __init__(self, run: str, endpoint: str, cfg: UpConfig):
+        import zenoh
+
+        from shared.keys import Keys
+        from shared.messages import MessageError, decode
+        from shared.session import SessionSpec, build_config
+
+        keys = Keys(run)
+        self.events: list[tuple[str, dict]] = []
+        self.came: dict[str, float] = {}  # node name -> when its liveliness token last appeared (launcher's clock)
+
+        def on_gamma(s):
+            try:
+                self.events.append(("gamma", decode(s.payload.to_bytes(), "gamma", run)))
+            except MessageError:
+                pass
+
+        def on_clock(s):
+            try:
+                self.events.append(("clock", decode(s.payload.to_bytes(), "clock", run)))
+            except MessageError:
+                pass
+
+        def on_alive(s):
+            if s.kind == zenoh.SampleKind.PUT:
+                self.came[str(s.key_expr).rsplit("/", 1)[-1]] = time.monotonic()
+
+        proto = endpoint.split("/", 1)[0]
+        spec = SessionSpec(listen=(f"{proto}/127.0.0.1:0",), connect=(endpoint,), config_file=cfg.zenoh_config,
+                           override=("mode", "listen", "connect"))
+        self.session = zenoh.open(build_config(spec))
+        self.subs = [self.session.declare_subscriber(keys.gamma, on_gamma),
+                     self.session.declare_subscriber(keys.clock, on_clock),
+                     self.session.liveliness().declare_subscriber(f"{keys.base}/alive/**", on_alive, history=True)]
+
+    def close(self) -> None:
+        for s in self.subs:
+            try:
+                s.undeclare()
+            except Exception:  # noqa: BLE001 - closing anyway
+                pass
+        self.subs.clear()
+        self.session.close()
+
+
+def _watch(procs: list[Proc], cfg: UpConfig, say, env: dict[str, str], watched: dict[str, Any],
+           listener: _Listener) -> None:
     """Print a live summary until the leader ends the run, then let the others finish. While the
     run lasts, a node that exits with an error is restarted, up to ``cfg.restart`` times.
 
@@ -408,124 +465,90 @@ def _watch(run: str, endpoint: str, procs: list[Proc], cfg: UpConfig, say, env: 
     others are stopped within a few seconds). After the run's 'done', an evaluator or recorder
     whose liveliness token appeared only after it (restarted too late to hear it) is stopped at
     once instead of being waited for."""
-    import zenoh
-
-    from shared.keys import Keys
-    from shared.messages import MessageError, decode
-    from shared.session import SessionSpec, build_config
-
-    keys = Keys(run)
     leader = next(p for p in procs if p.role == "leader")
-    events: list[tuple[str, dict]] = []
+    events, came = listener.events, listener.came
+    t_done: float | None = None
+    last_gamma = None
+    warned: set[str] = set()
+    ended = False  # the leader's 'done' went out: the run is over and nothing is restarted
+    while True:
+        lead_due, _, _ = restart_due(procs, ended, cfg.restart)
+        if lead_due is False:
+            code = leader.popen.returncode
+            if code != 0 and not ended:
+                watched["failed"] = f"the leader exited with code {code} before the end of the run" + (
+                    f" ({leader.restarts} restarts)" if leader.restarts else
+                    " (swarm up --restart N restarts it)")
+                say(f"  {watched['failed']}; see {leader.log}: stopping the swarm")
+            break  # the run has ended (or its leader cannot be restarted)
+        if lead_due:
+            _restart(leader, env, say)
+        time.sleep(0.2)
+        while events:
+            kind, m = events.pop(0)
+            if kind == "clock" and m["phase"] == "done":
+                ended = True
+                t_done = time.monotonic() if t_done is None else t_done
+            if kind == "gamma":
+                last_gamma = m
+                watched["gammas"][m["episode"]] = m
+                say(f"  episode {m['episode']:4d}  Γ_Ave {m['gamma_ave']:9.3f}  σ {m['sigma']:8.3f}")
+            elif m["phase"] == "end" and (m["episode"] + 1) % max(1, cfg.episodes // 10) == 0:
+                g = f"  (last Γ_Ave {last_gamma['gamma_ave']:.3f})" if last_gamma else ""
+                say(f"  episode {m['episode'] + 1}/{cfg.episodes} done, {m['followers']} followers alive{g}")
+        if ended or leader.popen.poll() is not None:
+            continue  # the run is ending (or its leader is to be restarted first)
+        _, due, exhausted = restart_due(procs, ended, cfg.restart)
+        for p in due:
+            _restart(p, env, say)
+        for p in exhausted:
+            if p.name not in warned:
+                warned.add(p.name)
+                say(f"  warning: {p.name} exited early (code {p.popen.returncode}); see {p.log}")
+    # after the leader: the evaluator's last evaluation and the recorder's footer; the other
+    # nodes end on the clock's 'done' (or, when faults may have lost it, once the leader is
+    # gone), and are given a little while to do so before they are stopped
+    if t_done is None:  # the leader has gone: its 'done' is out, or will never be
+        t_done = time.monotonic()
+    t_end = time.time() + (5 if watched["failed"] else 120)
+    t_others = time.time() + (5 if watched["failed"] else OTHERS_GRACE)
+    stopped: set[str] = set()
 
-    def on_gamma(s):
-        try:
-            events.append(("gamma", decode(s.payload.to_bytes(), "gamma", run)))
-        except MessageError:
-            pass
+    def missed_done(p: Proc) -> bool:
+        """An evaluator or recorder restarted too late to hear the run's 'done': its liveliness
+        token (declared once its subscriptions are in place) came back only after it, or it is
+        still running :data:`RESTARTED_GRACE` s after it (Zenoh may route a new subscription a
+        moment after its token, so a token seen just before 'done' proves nothing)."""
+        if p.restarts == 0:
+            return False
+        return came.get(p.name, -1.0) > t_done or time.monotonic() > t_done + RESTARTED_GRACE
 
-    def on_clock(s):
-        try:
-            events.append(("clock", decode(s.payload.to_bytes(), "clock", run)))
-        except MessageError:
-            pass
+    def waiting(p: Proc) -> bool:
+        return p.popen.poll() is None and (p.role in ("evaluator", "recorder") or time.time() < t_others)
 
-    proto = endpoint.split("/", 1)[0]
-    spec = SessionSpec(listen=(f"{proto}/127.0.0.1:0",), connect=(endpoint,), config_file=cfg.zenoh_config,
-                       override=("mode", "listen", "connect"))
-    came: dict[str, float] = {}  # node name -> when its liveliness token last appeared (launcher's clock)
-
-    def on_alive(s):
-        if s.kind == zenoh.SampleKind.PUT:
-            came[str(s.key_expr).rsplit("/", 1)[-1]] = time.monotonic()
-
-    with zenoh.open(build_config(spec)) as session:
-        subs = [session.declare_subscriber(keys.gamma, on_gamma), session.declare_subscriber(keys.clock, on_clock),
-                session.liveliness().declare_subscriber(f"{keys.base}/alive/**", on_alive, history=True)]
-        t_done: float | None = None
-        last_gamma = None
-        warned: set[str] = set()
-        ended = False  # the leader's 'done' went out: the run is over and nothing is restarted
-        while True:
-            lead_due, _, _ = restart_due(procs, ended, cfg.restart)
-            if lead_due is False:
-                code = leader.popen.returncode
-                if code != 0 and not ended:
-                    watched["failed"] = f"the leader exited with code {code} before the end of the run" + (
-                        f" ({leader.restarts} restarts)" if leader.restarts else
-                        " (swarm up --restart N restarts it)")
-                    say(f"  {watched['failed']}; see {leader.log}: stopping the swarm")
-                break  # the run has ended (or its leader cannot be restarted)
-            if lead_due:
-                _restart(leader, env, say)
-            time.sleep(0.2)
-            while events:
-                kind, m = events.pop(0)
-                if kind == "clock" and m["phase"] == "done":
-                    ended = True
-                    t_done = time.monotonic() if t_done is None else t_done
-                if kind == "gamma":
-                    last_gamma = m
-                    watched["gammas"][m["episode"]] = m
-                    say(f"  episode {m['episode']:4d}  Γ_Ave {m['gamma_ave']:9.3f}  σ {m['sigma']:8.3f}")
-                elif m["phase"] == "end" and (m["episode"] + 1) % max(1, cfg.episodes // 10) == 0:
-                    g = f"  (last Γ_Ave {last_gamma['gamma_ave']:.3f})" if last_gamma else ""
-                    say(f"  episode {m['episode'] + 1}/{cfg.episodes} done, {m['followers']} followers alive{g}")
-            if ended or leader.popen.poll() is not None:
-                continue  # the run is ending (or its leader is to be restarted first)
-            _, due, exhausted = restart_due(procs, ended, cfg.restart)
-            for p in due:
-                _restart(p, env, say)
-            for p in exhausted:
-                if p.name not in warned:
-                    warned.add(p.name)
-                    say(f"  warning: {p.name} exited early (code {p.popen.returncode}); see {p.log}")
-        # after the leader: the evaluator's last evaluation and the recorder's footer; the other
-        # nodes end on the clock's 'done' (or, when faults may have lost it, once the leader is
-        # gone), and are given a little while to do so before they are stopped
-        if t_done is None:  # the leader has gone: its 'done' is out, or will never be
-            t_done = time.monotonic()
-        t_end = time.time() + (5 if watched["failed"] else 120)
-        t_others = time.time() + (5 if watched["failed"] else OTHERS_GRACE)
-        stopped: set[str] = set()
-
-        def missed_done(p: Proc) -> bool:
-            """An evaluator or recorder restarted too late to hear the run's 'done': its liveliness
-            token (declared once its subscriptions are in place) came back only after it, or it is
-            still running :data:`RESTARTED_GRACE` s after it (Zenoh may route a new subscription a
-            moment after its token, so a token seen just before 'done' proves nothing)."""
-            if p.restarts == 0:
-                return False
-            return came.get(p.name, -1.0) > t_done or time.monotonic() > t_done + RESTARTED_GRACE
-
-        def waiting(p: Proc) -> bool:
-            return p.popen.poll() is None and (p.role in ("evaluator", "recorder") or time.time() < t_others)
-
-        while time.time() < t_end and any(waiting(p) for p in procs):
-            time.sleep(0.2)
-            while events:
-                kind, m = events.pop(0)
-                if kind == "clock" and m["phase"] == "done":
-                    t_done = min(t_done, time.monotonic())
-                if kind == "gamma":
-                    watched["gammas"][m["episode"]] = m
-                    say(f"  final (episode {m['episode']})  Γ_Ave {m['gamma_ave']:9.3f}  σ {m['sigma']:8.3f}")
-            for p in procs:
-                if p.name in stopped or p.popen.poll() is not None:
-                    continue
-                late = p.role not in ("evaluator", "recorder") and time.time() >= t_others
-                if late or missed_done(p):
-                    # a follower or planner still running OTHERS_GRACE s after the end (it missed the 'done',
-                    # or a pass is long) is stopped now: the evaluator waits for the writers to leave
-                    stopped.add(p.name)
-                    say(f"  {p.name} came back after the run's end and cannot hear it: stopped" if not late else
-                        f"  {p.name} is still running {OTHERS_GRACE:g} s after the run's end: stopped")
-                    try:
-                        os.killpg(p.popen.pid, signal.SIGTERM)
-                    except ProcessLookupError:
-                        pass
-        for s in subs:
-            s.undeclare()
+    while time.time() < t_end and any(waiting(p) for p in procs):
+        time.sleep(0.2)
+        while events:
+            kind, m = events.pop(0)
+            if kind == "clock" and m["phase"] == "done":
+                t_done = min(t_done, time.monotonic())
+            if kind == "gamma":
+                watched["gammas"][m["episode"]] = m
+                say(f"  final (episode {m['episode']})  Γ_Ave {m['gamma_ave']:9.3f}  σ {m['sigma']:8.3f}")
+        for p in procs:
+            if p.name in stopped or p.popen.poll() is not None:
+                continue
+            late = p.role not in ("evaluator", "recorder") and time.time() >= t_others
+            if late or missed_done(p):
+                # a follower or planner still running OTHERS_GRACE s after the end (it missed the 'done',
+                # or a pass is long) is stopped now: the evaluator waits for the writers to leave
+                stopped.add(p.name)
+                say(f"  {p.name} came back after the run's end and cannot hear it: stopped" if not late else
+                    f"  {p.name} is still running {OTHERS_GRACE:g} s after the run's end: stopped")
+                try:
+                    os.killpg(p.popen.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
 
 
 def _save_final(table, out: Path, run: str, cfg: UpConfig) -> Path:
