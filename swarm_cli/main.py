@@ -435,7 +435,10 @@ def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, start
           Tables 4.7-4.11, Figures 4.14-4.20, 4.23, 4.24.
 
     Each finished learner is saved at once under OUT/EXP/runs and reused by a rerun;
-    Ctrl-C stops after the current episode and keeps the finished runs.
+    Ctrl-C stops after the current episode (during QDP, after the current backup,
+    keeping nothing of QDP) and keeps the finished runs. Experiment II refuses to
+    start from an interrupted F_Q(0.1), and each of its runs records the table it
+    started from: a rerun after exp1's F_Q(0.1) changed retrains them.
     """
     from swarm.trainer import set_threads
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import io
 import json
 import time
@@ -175,10 +176,15 @@ def conflicts(exp: str, out_root: Path, scale: Scale, seed: int, episodes: int |
         src_cfg = run_specs(scale, seed, None, start)[0]
         src = run_file(out_root / "exp1", src_cfg)
         if src.exists():
-            d = _config_differences(read_meta(src), M1, src_cfg, ignore=("episodes",))
+            src_meta = read_meta(src)
+            d = _config_differences(src_meta, M1, src_cfg, ignore=("episodes",))
             if d:
                 found.append(f"{src}, which Experiment II starts from, was trained with other settings ({d}): run "
                              "exp1 with the same options first")
+            elif src_meta.get("interrupted"):
+                found.append(f"{src}, which Experiment II starts from, is an interrupted run "
+                             f"({src_meta.get('episodes_done', '?')} of {src_cfg.episodes} episodes): run exp1 "
+                             "with the same options first, which finishes it")
     return found
 
 
@@ -206,8 +212,8 @@ def reproduce(exp: str, out_root: Path, quick: bool, seed: int, progress: Callab
     if exp == "exp2":  # check the prerequisite before any work
         src = run_file(out_root / "exp1", run_specs(scale, seed, episodes, start)[0])  # F_Q(0.1) of Exp I
         if not src.exists():
-            raise FileNotFoundError(f"Experiment II starts from F_Q(0.1) of Experiment I ({src}); "
-                                    f"run `swarm reproduce exp1{' --quick' if quick else ''}` first")
+            raise FileNotFoundError(f"Experiment II starts from F_Q(0.1) of Experiment I ({src}); run `swarm "
+                                    f"reproduce exp1{' --quick' if quick else ''} --out {out_root}` first")
     qdp_path = out_root / "exp1" / "qdp_M1.npz"
     if qdp_path.exists():  # a folder's runs are of one start distribution: said first, as the likeliest mix-up
         _check_start(qdp_path, start)
@@ -227,7 +233,7 @@ def reproduce(exp: str, out_root: Path, quick: bool, seed: int, progress: Callab
                  "old file stays until the new one is complete")
     if stale or not qdp_path.exists():
         progress(f"[{exp}] QDP F_DP(1..{scale.qdp_backups}) in M1 (S={scale.qdp_samples}) ...")
-        _run_qdp(qdp_path, scale, evaluator_for, progress)
+        _run_qdp(qdp_path, scale, evaluator_for, progress, stop)
     qmeta = read_meta(qdp_path)
     _check_start(qdp_path, start)
     dp6 = load_policy(f"{qdp_path}:6")
@@ -236,16 +242,21 @@ def reproduce(exp: str, out_root: Path, quick: bool, seed: int, progress: Callab
     progress(f"[{exp}] benchmark F_DP(6) in {model.name}: Γ_Ave {bench:.3f}")
 
     # 2. learners
-    init_q = None
+    init_q, init = None, {}
     if exp == "exp2":
         init_q, _ = load_q(src)
+        init = {"init": {"path": str(src), "sha256": hashlib.sha256(init_q.tobytes()).hexdigest()}}
     results: dict[str, dict[str, Any]] = {}
     for cfg in run_specs(scale, seed, episodes, start):
+        if stop is not None and stop.stop:  # a Ctrl-C that came between two runs (or during QDP's last step)
+            raise KeyboardInterrupt(f"stopped before {_label(cfg, scale)}; the finished runs are kept in {out}")
         path = run_file(out, cfg)
         label = _label(cfg, scale)
         if path.exists():
             q, meta = load_q(path)
             differs = _config_differences(meta, model, cfg)
+            if init and meta.get("init", init["init"])["sha256"] != init["init"]["sha256"]:
+                differs = ", ".join(filter(None, [differs, f"it started from another {src.name} than {src}'s"]))
             if meta.get("interrupted"):
                 progress(f"[{exp}] {label}: {path} is an interrupted run; retraining it")
             elif differs:
@@ -258,7 +269,7 @@ def reproduce(exp: str, out_root: Path, quick: bool, seed: int, progress: Callab
         if res.interrupted:
             save_result(path, model, cfg, res, ev, force=True, benchmark=bench)
             raise KeyboardInterrupt(f"stopped during {label}; partial result in {path}")
-        save_result(path, model, cfg, res, ev, force=True, benchmark=bench, extra={"label": label})
+        save_result(path, model, cfg, res, ev, force=True, benchmark=bench, extra={"label": label, **init})
         q, meta = load_q(path)
         results[label] = {"q": q, "meta": meta}
 
@@ -275,7 +286,9 @@ def reproduce(exp: str, out_root: Path, quick: bool, seed: int, progress: Callab
     return summary
 
 
-def _run_qdp(path: Path, scale: Scale, evaluator_for, progress) -> None:
+def _run_qdp(path: Path, scale: Scale, evaluator_for, progress, stop=None) -> None:
+    """F_DP(1..backups) of ``scale`` into ``path``, evaluated in M1 and M2, written once complete. A
+    Ctrl-C (``stop``) ends it after the current backup, and nothing of it is kept."""
     from swarm.qdp import QDPConfig, ValueIteration
 
     from .storage import save_policies
@@ -292,6 +305,9 @@ def _run_qdp(path: Path, scale: Scale, evaluator_for, progress) -> None:
         tables.append(pol)
         labels.append(n)
         progress(f"  F_DP({n}) Γ_Ave M1 {curve['M1'][-1]['gamma_ave']:.3f}  M2 {curve['M2'][-1]['gamma_ave']:.3f}")
+        if stop is not None and stop.stop:
+            raise KeyboardInterrupt(f"stopped during QDP, after F_DP({n}); QDP is kept only once complete, "
+                                    f"and {path} was not written")
     es = evs["M1"].evalset
     meta = {"kind": "qdp", "name": "F_DP[M1]", "model": M1.to_dict(), "qdp": cfg.to_dict(), "curve": curve,
             "evalset": {"seed": es.seed, "trajectories": es.n, "steps": es.steps, "start": es.start}}

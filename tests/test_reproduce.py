@@ -64,7 +64,52 @@ def test_a_rerun_reuses_finished_runs_and_exp2_exp3_follow(out):
 
 def test_exp2_needs_exp1(tmp_path):
     r = _swarm("reproduce", "exp2", "--quick", "--out", str(tmp_path / "empty"))
-    assert r.returncode != 0 and "run `swarm reproduce exp1" in r.stderr
+    assert r.returncode != 0 and f"run `swarm reproduce exp1 --quick --out {tmp_path / 'empty'}` first" in r.stderr
+
+
+def test_exp2_refuses_an_interrupted_start_and_its_runs_record_the_table_they_started_from(out, tmp_path):
+    """Experiment II starts from F_Q(0.1) of Experiment I: from an interrupted one (a Ctrl-C during
+    it) it refuses to start; the runs it makes record that table (its SHA-256), so that a rerun
+    after exp1's F_Q(0.1) has changed retrains them rather than reusing them."""
+    import hashlib
+
+    import numpy as np
+
+    from swarm.params import M1
+    from swarm_cli.reproduce import QUICK, conflicts, run_file, run_specs
+    from swarm_cli.storage import load_q, save_q
+
+    d, _ = out
+    src_cfg = run_specs(QUICK, 0, None, "grid")[0]
+    q_src, _ = load_q(run_file(d / "exp1", src_cfg))
+    made = [run_file(d / "exp2", cfg) for cfg in run_specs(QUICK, 0, 2, "grid")]
+    made = [p for p in made if p.exists()]  # by the test that ran exp2 in this folder (2 episodes)
+    assert made
+    for path in made:
+        assert load_q(path)[1]["init"]["sha256"] == hashlib.sha256(q_src.tobytes()).hexdigest()
+    cut = run_file(tmp_path / "exp1", src_cfg)
+    save_q(cut, np.zeros_like(q_src), {"kind": "learned", "learner": src_cfg.to_dict(), "model": M1.to_dict(),
+                                       "interrupted": True, "episodes_done": 7})
+    found = conflicts("exp2", tmp_path, QUICK, 0, None, "grid")
+    assert any("is an interrupted run (7 of 40 episodes)" in f for f in found), found
+
+
+def test_a_ctrl_c_during_qdp_stops_it_after_the_current_backup_and_keeps_nothing(tmp_path):
+    import dataclasses
+
+    from evaluation.evalset import make_evalset
+    from evaluation.gamma import Evaluator
+    from swarm_cli.reproduce import QUICK, _run_qdp
+
+    class Stopped:
+        stop = True
+
+    lines: list[str] = []
+    scale = dataclasses.replace(QUICK, qdp_backups=3, qdp_samples=1)
+    with pytest.raises(KeyboardInterrupt, match="after F_DP\\(1\\)"):
+        _run_qdp(tmp_path / "qdp_M1.npz", scale, lambda m: Evaluator.build(m, evalset=make_evalset(n=4, steps=5)),
+                 lines.append, Stopped())
+    assert len(lines) == 1 and not (tmp_path / "qdp_M1.npz").exists()
 
 
 def test_a_rerun_reuses_a_run_only_if_its_settings_match():
