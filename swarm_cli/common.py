@@ -79,7 +79,9 @@ def make_evaluator(model: Model, eval_seed: int | None, trajectories: int, steps
         es = make_evalset(seed=DEFAULT_SEED if eval_seed is None else eval_seed, n=trajectories, steps=steps,
                           bank_size=model.roll_loop.trajectories, start=start)
     except ValueError as exc:
-        raise click.BadParameter(str(exc)) from None
+        hint = "--start" if str(exc).startswith("start ") else "--trajectories / --steps" \
+            if str(exc).startswith(("n ", "steps")) else None
+        raise click.BadParameter(str(exc), param_hint=hint) from None
     return Evaluator.build(model, Cost(), es, bank=bank)
 
 

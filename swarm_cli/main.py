@@ -270,6 +270,17 @@ def compare(policies, baseline, model_name, confidence, markdown, csv_path, forc
                    "two_sample": [r.to_dict() for r in two], "paired": [r.to_dict() for r in paired]})
 
 
+_LEARNER_OPTIONS = {"alpha": "--alpha", "start": "--train-start", "epsilon": "--epsilon", "followers": "--followers",
+                    "planner_agents": "--planner-agents", "planner_budget": "--planner-budget",
+                    "episodes": "--episodes", "seed": "--seed", "rho": "--alpha-params", "power": "--alpha-params",
+                    "floor": "--alpha-params", "threads": "--threads", "model_kind": "--model-kind"}
+
+
+def _learner_option(message: str) -> str | None:
+    """The `swarm train` option a LearnerConfig (or set_threads) error is about, from its first word."""
+    return _LEARNER_OPTIONS.get(message.split(" ", 1)[0].strip("'\""))
+
+
 def _labelled(base, pols: list) -> list:
     """(label, policy) for each (address, policy): its name, or, where two would share one (two
     `swarm train` runs of the same α are both F_Q(var)), the name with the address it came from
@@ -310,7 +321,9 @@ def _labelled(base, pols: list) -> list:
               help="The training followers' start distribution: grid (uniform over X²), annulus, or disc:R. "
                    "--start sets the evaluation set's, independently.")
 @click.option("--init", "init_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Start from the Q-table of this file (e.g. an Experiment I result for Experiment II).")
+              help="Start from the Q-table of this file (e.g. an Experiment I result for Experiment II). This "
+                   "is a new run from that table, not the resumption of an interrupted one: its episodes (and "
+                   "so its random streams) count from 0 again, and Dyna's internal models start empty.")
 @click.option("--stride", type=click.IntRange(1), default=1, show_default=True,
               help="Measure Γ_Ave every STRIDE episodes (1: every episode, as the thesis).")
 @click.option("--benchmark", "benchmark_addr", default=None,
@@ -351,7 +364,7 @@ def train(algorithm, alpha, model_name, followers, planner_agents, planner_budge
                             seed=seed, rho=rho, power=power, floor=floor, start=train_start)
         set_threads(threads)
     except ValueError as exc:
-        raise click.BadParameter(str(exc)) from None
+        raise click.BadParameter(str(exc), param_hint=_learner_option(str(exc))) from None
     output = output or Path(f"{cfg.label.replace('(', '_').replace(')', '')}_{model.name}.npz")
     try:
         check_writable(output, force)  # before the training, not after it

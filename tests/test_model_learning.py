@@ -138,7 +138,8 @@ def test_learned_submodels_reproduce_deterministic_world(det_trainer, which):
     if which == "model_l":
         assert im.counts.sum() == 3 * T  # every leader step of 3 episodes
     else:
-        assert 3 * 5 < im.counts.sum() <= 3 * 5 * T  # the steps the 5 on-line followers flew
+        # every step of the 5 on-line followers: they fly on after leaving X² (fly_out), feeding the model
+        assert im.counts.sum() == 3 * 5 * T
     for p, a, j in learned:
         np.testing.assert_allclose(im.sub[p, a, j, 0], _true_body_step(det_trainer, p, a), rtol=0, atol=1e-6)
     # masked pairs (beyond ±30°) are never learned
