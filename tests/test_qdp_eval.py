@@ -390,3 +390,19 @@ def test_qdp_beats_random_and_one_backup(banks, evaluators):
         d = g6 - other
         assert d.mean() + 4 * d.std(ddof=1) / math.sqrt(n) < 0
     assert np.all(valid_mask()[np.arange(N_ROLL)[None, None, None, :, None, None], pols[6]])
+
+
+def test_the_roll_sensitivity_study_flies_each_roll_loop_and_refuses_bad_values():
+    import json
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "evaluation.roll_sensitivity", "--omega", "8,6", "--backups", "1",
+                        "--samples", "2"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    g8, g6 = out["gamma_ave"]["8.0"]["1"], out["gamma_ave"]["6.0"]["1"]
+    assert g8 > 0 and g6 > 0 and g8 != g6 and len(out["tests"]) == 1 and 0 <= out["tests"][0]["p"] <= 1
+    r = subprocess.run([sys.executable, "-m", "evaluation.roll_sensitivity", "--omega", "3"], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "must lie in (4, 100)" in r.stderr and "Traceback" not in r.stderr
