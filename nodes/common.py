@@ -128,7 +128,9 @@ class Node:
         self._status_pub = self.session.declare_publisher(self.keys.status(self.name), **PUB_QOS)
         self._direct: dict[str, Callable[[dict, str], None]] = {}
         self._clock_seen: dict[tuple[int, int, str], int] = {}
-        """Clock messages delivered: (episode, tick, phase) → leaders gone by then."""
+        """Clock messages delivered: (episode, tick, phase) → leaders gone when it was received."""
+        self._clock_stamps: dict[int, int] = {}
+        """id of a received clock message → leaders gone when it was received (:meth:`_stamp_clock`)."""
         self._clock_lock = threading.Lock()
         self._leaders_gone = 0
         """Leader liveliness tokens seen to go (watched once the node subscribes to the clock)."""
@@ -230,6 +232,8 @@ class Node:
             if msg is None:
                 return
             k = str(sample.key_expr)
+            if schema == "clock":  # the leaders gone when it arrived, not when a faulty link lets it out
+                self._stamp_clock(msg)
             if schema == "leader_state":  # the leader's tick, as this node sees it
                 self.links.advance_tick(msg["episode"], msg["tick"])
             if faults:
@@ -244,18 +248,22 @@ class Node:
     def _deliver(self, item: tuple[str, dict, str]) -> None:
         """A received message, past its link: to its handler (:meth:`subscribe`) or the inbox.
 
-        A clock message equal (episode, tick, phase) to one already delivered, with no leader
-        having left since, is a copy (a duplicating link's, or the network's) and is dropped,
-        counted as ``clock_repeats_ignored``: acting on it twice would plan or evaluate an episode
-        twice. A leader restarted with --resume announces its interrupted episode again, after
-        the crashed leader's liveliness token has gone, and that announcement is delivered."""
+        A clock message equal (episode, tick, phase) to one already delivered, and received
+        (from Zenoh, before any faulty link held it) with no more leaders gone than that one, is
+        a copy (a duplicating link's, or the network's) and is dropped, counted as
+        ``clock_repeats_ignored``: acting on it twice would plan or evaluate an episode twice. A
+        leader restarted with --resume announces its interrupted episode again, received after
+        the crashed leader's liveliness token has gone, and that announcement is delivered; what
+        a link still held of the crashed leader's counts as of the crashed leader."""
         if item[0] == "clock":
             m = item[1]
             ident = (m["episode"], m["tick"], m["phase"])
             with self._clock_lock:
-                gone = self._leaders_gone
-                repeat = self._clock_seen.get(ident) == gone
-                self._clock_seen[ident] = gone
+                gone = self._clock_stamps.get(id(m), self._leaders_gone)
+                seen = self._clock_seen.get(ident)
+                repeat = seen is not None and gone <= seen
+                if not repeat:
+                    self._clock_seen[ident] = gone
                 if len(self._clock_seen) > 64:  # the last episodes' messages are enough to see copies
                     newest = max(e for e, _, _ in self._clock_seen)
                     self._clock_seen = {k: v for k, v in self._clock_seen.items() if k[0] >= newest - 4}
@@ -287,6 +295,14 @@ class Node:
 
     def _watch_parent(self, parent: int) -> None:
         watch_parent(parent, self.stop, self.name, lambda: self.counters.update(stopped_launcher_gone=1))
+
+    def _stamp_clock(self, msg: dict) -> None:
+        """Note the leaders gone by the time ``msg`` (a clock message) was received."""
+        with self._clock_lock:
+            self._clock_stamps[id(msg)] = self._leaders_gone
+            if len(self._clock_stamps) > 256:  # those of messages delivered long ago
+                for key in list(self._clock_stamps)[:128]:
+                    del self._clock_stamps[key]
 
     def _count_leaders_gone(self) -> None:
         """Count the leader tokens that go (a crash, or the end), for :meth:`_deliver`'s copies."""

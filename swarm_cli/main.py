@@ -6,6 +6,7 @@ object, alone, on standard output; its report and progress go to standard error.
 
 from __future__ import annotations
 
+import re
 import sys
 import time
 from pathlib import Path
@@ -277,8 +278,11 @@ _LEARNER_OPTIONS = {"alpha": "--alpha", "start": "--train-start", "epsilon": "--
 
 
 def _learner_option(message: str) -> str | None:
-    """The `swarm train` option a LearnerConfig (or set_threads) error is about, from its first word."""
-    return _LEARNER_OPTIONS.get(message.split(" ", 1)[0].strip("'\""))
+    """The `swarm train` option a LearnerConfig (or set_threads) error is about: that of the first
+    setting the message names ("alpha must be ...", "need rho > 0 ...")."""
+    found = [(m.start(), opt) for key, opt in _LEARNER_OPTIONS.items()
+             if (m := re.search(rf"\b{key}\b", message))]
+    return min(found)[1] if found else None
 
 
 def _labelled(base, pols: list) -> list:
@@ -449,9 +453,10 @@ def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, start
 
     Each finished learner is saved at once under OUT/EXP/runs and reused by a rerun;
     Ctrl-C stops after the current episode (during QDP, after the current backup,
-    keeping nothing of QDP) and keeps the finished runs. Experiment II refuses to
-    start from an interrupted F_Q(0.1), and each of its runs records the table it
-    started from: a rerun after exp1's F_Q(0.1) changed retrains them.
+    keeping nothing of an unfinished QDP) and keeps the finished runs. Experiment II
+    refuses to start from an interrupted F_Q(0.1), and each of its runs records the
+    table it started from: a rerun after exp1's F_Q(0.1) changed retrains them
+    (runs made before this was recorded are reused, and said to be).
     """
     from swarm.trainer import set_threads
 

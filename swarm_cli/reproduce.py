@@ -182,8 +182,9 @@ def conflicts(exp: str, out_root: Path, scale: Scale, seed: int, episodes: int |
                 found.append(f"{src}, which Experiment II starts from, was trained with other settings ({d}): run "
                              "exp1 with the same options first")
             elif src_meta.get("interrupted"):
+                total = (src_meta.get("learner") or {}).get("episodes", "?")
                 found.append(f"{src}, which Experiment II starts from, is an interrupted run "
-                             f"({src_meta.get('episodes_done', '?')} of {src_cfg.episodes} episodes): run exp1 "
+                             f"({src_meta.get('episodes_done', '?')} of {total} episodes): run exp1 "
                              "with the same options first, which finishes it")
     return found
 
@@ -218,11 +219,12 @@ def reproduce(exp: str, out_root: Path, quick: bool, seed: int, progress: Callab
     if qdp_path.exists():  # a folder's runs are of one start distribution: said first, as the likeliest mix-up
         _check_start(qdp_path, start)
     found = conflicts(exp, out_root, scale, seed, episodes, start)
-    if found and (not force or any("Experiment II starts from" in f for f in found)):
+    source = [f for f in found if "Experiment II starts from" in f]
+    if source:  # not work to replace: what Experiment II needs is not there yet (--force cannot help)
+        raise ResultsConflict("Experiment II cannot start:\n  " + "\n  ".join(source))
+    if found and not force:
         raise ResultsConflict("the results folder holds work made with other settings, which this run would "
-                              "replace:\n  " + "\n  ".join(found) + "\nuse another --out"
-                              + ("" if any("Experiment II starts from" in f for f in found) else
-                                 ", or --force to replace them"))
+                              "replace:\n  " + "\n  ".join(found) + "\nuse another --out, or --force to replace them")
     out.mkdir(parents=True, exist_ok=True)  # only once the run is sure to go ahead
     ev = evaluator_for(model)
 
@@ -255,8 +257,12 @@ def reproduce(exp: str, out_root: Path, quick: bool, seed: int, progress: Callab
         if path.exists():
             q, meta = load_q(path)
             differs = _config_differences(meta, model, cfg)
-            if init and meta.get("init", init["init"])["sha256"] != init["init"]["sha256"]:
-                differs = ", ".join(filter(None, [differs, f"it started from another {src.name} than {src}'s"]))
+            if init and "init" not in meta and not differs and not meta.get("interrupted"):
+                progress(f"[{exp}] {label}: {path} does not record the table it started from (made before that "
+                         f"was recorded); reused as it is: remove it to train it again from {src}")
+            elif init and meta.get("init", init["init"])["sha256"] != init["init"]["sha256"]:
+                differs = ", ".join(filter(None, [differs, f"it started from another table than the {src} there "
+                                                           "now"]))
             if meta.get("interrupted"):
                 progress(f"[{exp}] {label}: {path} is an interrupted run; retraining it")
             elif differs:
@@ -305,7 +311,7 @@ def _run_qdp(path: Path, scale: Scale, evaluator_for, progress, stop=None) -> No
         tables.append(pol)
         labels.append(n)
         progress(f"  F_DP({n}) Γ_Ave M1 {curve['M1'][-1]['gamma_ave']:.3f}  M2 {curve['M2'][-1]['gamma_ave']:.3f}")
-        if stop is not None and stop.stop:
+        if stop is not None and stop.stop and n < scale.qdp_backups:  # a finished QDP is saved, and stops after
             raise KeyboardInterrupt(f"stopped during QDP, after F_DP({n}); QDP is kept only once complete, "
                                     f"and {path} was not written")
     es = evs["M1"].evalset

@@ -210,13 +210,14 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
         say_text(as_json, f"recording: {summary['recording']}")
     if as_json:
         emit_json(summary)
+    for e in summary.get("errors", []):  # what it learned, or its summary, could not all be kept
+        click.echo(f"swarm up: {e}", err=True)
     if summary.get("interrupted"):
         sys.exit(130)
     if summary.get("failed"):
         click.echo(f"swarm up: the run failed: {summary['failed']}", err=True)
         sys.exit(1)
-    if summary.get("errors"):  # the run ended, but what it learned or its summary could not all be kept
-        click.echo(f"swarm up: {'; '.join(summary['errors'])}", err=True)
+    if summary.get("errors"):
         sys.exit(1)
 
 

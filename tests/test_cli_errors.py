@@ -365,3 +365,19 @@ def test_zenoh_error_text_keeps_the_reason_of_each_kind_of_error(tmp_path):
         texts.append(zenoh_error_text(exc.value))
     assert texts[0].startswith("expected identifier or string (line 2, column 1)"), texts
     assert "nonsense" in texts[1] and all(".rs:" not in t and "\n" not in t for t in texts), texts
+
+
+@pytest.mark.parametrize("ending, code", [({"interrupted": True}, 130), ({"failed": "the leader died"}, 1), ({}, 1)])
+def test_swarm_up_says_what_it_could_not_keep_however_the_run_ended(monkeypatch, ending, code, tmp_path):
+    """A final table a full disk refused is said on standard error whether the run ended, failed or
+    was interrupted (interrupted, it used to be in the JSON only)."""
+    from click.testing import CliRunner
+
+    import swarm_cli.swarm_up as up_mod
+    from swarm_cli.main import main
+
+    summary = {"curve": [], "recording": "r.mcap", "errors": ["cannot save the final table to x (disk full)"],
+               **ending}
+    monkeypatch.setattr(up_mod, "launch", lambda cfg, say: summary)
+    r = CliRunner().invoke(main, ["up", "--episodes", "1", "--out", str(tmp_path)])
+    assert r.exit_code == code and "swarm up: cannot save the final table to x (disk full)" in r.output, r.output

@@ -231,13 +231,26 @@ def test_a_repeated_clock_message_is_acted_on_once_until_a_leader_has_left():
         time.sleep(0.5)  # its token has reached the other session
         n._deliver(("clock", start, key))  # a leader came, but none left: still a copy
         assert n.counters["clock_repeats_ignored"] == 3
+        # what a faulty link still holds of this leader comes out after it has gone: received before,
+        # it counts as this leader's (a held first copy is delivered, a held second copy is not)
+        held_start = {**start, "episode": 5}
+        held_copy = end  # delivered above: this is its second copy, still in a link
+        n._stamp_clock(held_start)
+        n._stamp_clock(held_copy)
         lead.close()
         lead = None
         assert _wait(lambda: n._leaders_gone == 1), "the leader's token was never seen to go"
-        n._deliver(("clock", start, key))
-        n._deliver(("clock", start, key))
+        n._deliver(("clock", held_start, key))
+        n._deliver(("clock", held_copy, key))
+        assert n.counters["clock_repeats_ignored"] == 4
+        # the restarted leader's announcements of episodes 4 and 5, received now: delivered, once each
+        again4, again5 = dict(start), dict(held_start)
+        for m in (again4, again5):
+            n._stamp_clock(m)
+        for m in (again4, again4, again5):
+            n._deliver(("clock", m, key))
         got = [n.inbox.get_nowait()[1] for _ in range(n.inbox.qsize())]
-        assert got == [start] and n.counters["clock_repeats_ignored"] == 4
+        assert got == [held_start, start, held_start] and n.counters["clock_repeats_ignored"] == 5
     finally:
         n.close()
         if lead is not None:

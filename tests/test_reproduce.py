@@ -110,6 +110,10 @@ def test_a_ctrl_c_during_qdp_stops_it_after_the_current_backup_and_keeps_nothing
         _run_qdp(tmp_path / "qdp_M1.npz", scale, lambda m: Evaluator.build(m, evalset=make_evalset(n=4, steps=5)),
                  lines.append, Stopped())
     assert len(lines) == 1 and not (tmp_path / "qdp_M1.npz").exists()
+    # a stop that comes during the last backup leaves a finished QDP: it is saved (the learners' loop stops next)
+    _run_qdp(tmp_path / "qdp_M1.npz", dataclasses.replace(scale, qdp_backups=1),
+             lambda m: Evaluator.build(m, evalset=make_evalset(n=4, steps=5)), lines.append, Stopped())
+    assert (tmp_path / "qdp_M1.npz").exists()
 
 
 def test_a_rerun_reuses_a_run_only_if_its_settings_match():
