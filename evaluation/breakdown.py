@@ -70,16 +70,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     rho0 = np.hypot(ev.evalset.follower_z0[:, 0], ev.evalset.follower_z0[:, 1])
     out: dict = {"start": a.start, "model": a.model, "policies": {}}
+    width = max(len("policy"), *(len(n) for n in tables))
     print(f"Γ_Ave by the follower's start distance ({a.model}, starts {a.start}):")
-    print("  policy" + "".join(f"  {lo:g}–{hi:g} m" for lo, hi in zip(BANDS, BANDS[1:], strict=False))
-          + "  |  all  median  p99")
+    bands = "".join(f"{f'{lo:g}–{hi:g} m':>12}" for lo, hi in zip(BANDS, BANDS[1:], strict=False))
+    print(f"  {'policy':<{width}}{bands}  | {'all':>8} {'median':>8} {'p99':>8}")
     for name, t in tables.items():
         g = ev.gamma(t)
         rows = by_band(g, rho0)
         out["policies"][name] = {"gamma_ave": float(g.mean()), "median": float(np.median(g)),
                                  "p99": float(np.quantile(g, 0.99)), "bands": rows}
-        cells = "".join(f"  {r['gamma_ave']:8.2f}" if r["gamma_ave"] is not None else "        –" for r in rows)
-        print(f"  {name}{cells}  |  {g.mean():.3f}  {np.median(g):.2f}  {np.quantile(g, 0.99):.1f}")
+        cells = "".join(f"{r['gamma_ave']:12.2f}" if r["gamma_ave"] is not None else f"{'–':>12}" for r in rows)
+        print(f"  {name:<{width}}{cells}  | {g.mean():8.3f} {np.median(g):8.2f} {np.quantile(g, 0.99):8.1f}")
     if radii:
         ref, other = list(tables)[:2]
         out["hybrid"] = []
