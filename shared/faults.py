@@ -343,12 +343,33 @@ def parse_config(data: dict[str, Any]) -> FaultConfig:
             raise ValueError(f"[[link]] #{i}: key {pattern!r} matches no message key of a swarm; keys are "
                              f"flock/<run>/ followed by one of {', '.join(DATA_KEYS)} (liveliness tokens are never "
                              "faulted)")
+        if not received_through_a_link(pattern, receiver):
+            at = f" at {receiver}" if receiver in RECEIVER_ROLES else ""
+            raise ValueError(f"[[link]] #{i} ({sel}): no node receives {pattern!r}{at} through a link, so it would "
+                             "fault nothing; the links are " + ", ".join(
+                                 f"{k.split('/', 2)[2]} at {r or 'follower, planner, evaluator'}"
+                                 for k, r in ROLE_PAIRS.values())
+                             + " (the other keys reach only the recorder, which is never faulted)")
         twin = next((j for j, r in enumerate(rules) if (r.pattern, r.receiver) == (pattern, receiver)), None)
         if twin is not None:
             raise ValueError(f"[[link]] #{i} ({sel}) can never apply: [[link]] #{twin} names the same links, and the "
                              "first rule that matches a link is the one that applies")
         rules.append(FaultRule(pattern, faults, receiver, sel))
     return FaultConfig(seed=seed, rules=tuple(rules))
+
+
+def received_through_a_link(pattern: str, receiver: str | None = None) -> bool:
+    """Whether some node receives a key of ``pattern`` through a link (:data:`ROLE_PAIRS`: the keys
+    nodes subscribe to, and who), at ``receiver`` if it is a role; a glob of node names, whose
+    roles are not known here, is checked by the key alone."""
+    segs = pattern.split("/")
+    for key, role in ROLE_PAIRS.values():
+        roles = ("follower", "planner", "evaluator") if role is None else (role,)
+        if receiver in RECEIVER_ROLES and receiver not in roles:
+            continue
+        if _intersects(segs, [None if x == "*" else x for x in key.split("/")]):
+            return True
+    return False
 
 
 def unmatched_receivers(config: FaultConfig, nodes: dict[str, str]) -> list[str]:

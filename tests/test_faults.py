@@ -173,6 +173,12 @@ def test_a_link_delayed_in_ticks_is_told_from_one_in_ms_or_a_lossy_one():
      "[[link]] #1 (follower->leader) can never apply: [[link]] #0 names the same links"),
     ('[[link]]\nkey = "flock/*/clock"\nreceiver = "f1"\nloss = 0.1\n[[link]]\nkey = "flock/*/clock"\n'
      'receiver = "f1"\nduplicate = 0.5', "#1 (flock/*/clock) can never apply"),
+    # keys that no node receives through a link (at that role): they would fault nothing
+    ('[[link]]\nkey = "flock/*/follower/*/ack"\nreceiver = "follower"\nloss = 0.1',
+     "no node receives 'flock/*/follower/*/ack' at follower through a link"),
+    ('[[link]]\nkey = "flock/*/clock"\nreceiver = "leader"\nloss = 0.1', "receives 'flock/*/clock' at leader"),
+    ('[[link]]\nkey = "flock/*/links/*"\nloss = 0.1', "the other keys reach only the recorder"),
+    ('[[link]]\nkey = "flock/*/follower/*/state"\nloss = 0.1', "no node receives 'flock/*/follower/*/state'"),
 ])
 def test_settings_that_would_do_nothing_or_never_match_are_refused(text, words):
     with pytest.raises(ValueError) as exc:
@@ -196,3 +202,13 @@ def test_a_receiver_that_is_no_node_of_the_swarm_is_named():
     bad = unmatched_receivers(cfg, nodes)
     assert len(bad) == 2 and "#0" in bad[0] and "'folower-*'" in bad[0] and "#2" in bad[1]
     assert unmatched_receivers(load_config(""), nodes) == []
+
+
+def test_keys_received_through_links_are_accepted_at_their_receivers():
+    from shared.faults import ROLE_PAIRS, received_through_a_link
+
+    for key, role in ROLE_PAIRS.values():
+        assert received_through_a_link(key, role) and received_through_a_link(key)
+    assert received_through_a_link("flock/**") and received_through_a_link("flock/*/clock", "evaluator")
+    assert received_through_a_link("flock/*/follower/*/transition", "follower-1*")  # a glob: by the key alone
+    assert not received_through_a_link("flock/*/leader/state", "planner")  # its ticks only, never faulted
