@@ -15,16 +15,24 @@ import sys
 from scipy import stats
 
 
+def grid_policies(qdp: str, learned: str) -> dict:
+    """The two policies of the grid: F_DP(6) of the QDP file ``qdp`` and the learned ``learned``
+    (PolicyFileError if either cannot be read)."""
+    from swarm_cli.storage import load_policy
+
+    return {"F_DP(6)": load_policy(f"{qdp}:6").actions, "F_Q(var)": load_policy(learned).actions}
+
+
 def run_grid(qdp: str, learned: str, losses: list[float], latencies: list[int], seed: int = 0,
-             say=None) -> list[dict]:
-    """Every (policy, strategy, loss, latency) cell: Γ_Ave, σ, staleness, paired t-test against lossless."""
+             say=None, policies: dict | None = None) -> list[dict]:
+    """Every (policy, strategy, loss, latency) cell: Γ_Ave, σ, staleness, paired t-test against lossless.
+    ``policies``: those of :func:`grid_policies`, if already loaded."""
     from evaluation.gamma import Evaluator
     from evaluation.lossy import STRATEGIES, LossyLink, gamma_lossy
     from swarm.params import M1
-    from swarm_cli.storage import load_policy
 
     ev = Evaluator.build(M1)
-    policies = {"F_DP(6)": load_policy(f"{qdp}:6").actions, "F_Q(var)": load_policy(learned).actions}
+    policies = policies if policies is not None else grid_policies(qdp, learned)
     rows = []
     for name, pol in policies.items():
         clean = ev.gamma(pol)
@@ -219,14 +227,13 @@ def main(argv: list[str] | None = None) -> int:
                     default="0,1,2,5", help="Latencies of the grid in ticks, comma-separated (default: %(default)s).")
     ap.add_argument("--seed", type=int, default=0, help="Seed of the loss draws (default: %(default)s).")
     a = ap.parse_args(argv)
-    from swarm_cli.storage import PolicyFileError, load_policy
+    from swarm_cli.storage import PolicyFileError
 
-    for address in (f"{a.qdp}:6", a.learned):  # before the evaluator is built: a mistake is one line
-        try:
-            load_policy(address)
-        except PolicyFileError as exc:
-            ap.error(str(exc))
-    rows = run_grid(a.qdp, a.learned, a.losses, a.latencies, a.seed)
+    try:  # before the evaluator is built: a mistake is one line
+        policies = grid_policies(a.qdp, a.learned)
+    except PolicyFileError as exc:
+        ap.error(str(exc))
+    rows = run_grid(a.qdp, a.learned, a.losses, a.latencies, a.seed, policies=policies)
     print(markdown(rows), end="")
     print(json.dumps({"rows": rows}))
     return 0

@@ -6,6 +6,7 @@ a clean stop on SIGTERM/SIGINT."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import queue
@@ -427,10 +428,8 @@ class Node:
         self.stop.set()
         for step in (self.links.stop, *(s.undeclare for s in self._subs),
                      *([self.token.undeclare] if self.token is not None else []), self.session.close):
-            try:
+            with contextlib.suppress(Exception):  # each step is tried; the error that stopped the node is reported
                 step()
-            except Exception:  # noqa: BLE001 - each step is tried; the error that stopped the node is reported
-                pass
         self._subs.clear()
         self.token = None
         _OPEN.discard(self)

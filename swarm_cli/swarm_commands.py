@@ -152,12 +152,12 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
         raise click.BadParameter(str(exc)) from None
     from shared.faults import load_config, unmatched_receivers
 
+    from .swarm_up import faulted_nodes
+
     try:
         fault_cfg = load_config(faults)  # --faults, or FLOCK_FAULTS, which every node inherits
-        receivers = {"leader": "leader", **{f"follower-{i}": "follower" for i in range(followers)},
-                     **({"planner": "planner"} if planner_agents > 0 else {}),
-                     **({} if no_evaluator else {"evaluator": "evaluator"})}
-        if unmatched := unmatched_receivers(fault_cfg, receivers):
+        if unmatched := unmatched_receivers(fault_cfg, faulted_nodes(followers, planner_agents > 0,
+                                                                     not no_evaluator)):
             raise ValueError("; ".join(unmatched))
     except (ValueError, OSError) as exc:
         raise click.BadParameter(f"{exc}", param_hint="--faults" if faults else "FLOCK_FAULTS") from None

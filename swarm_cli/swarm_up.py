@@ -10,6 +10,7 @@ messages, and at the end (or on Ctrl-C) stops every process and removes the segm
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -211,6 +212,17 @@ def check_out(cfg: UpConfig) -> None:
                              "--out, or remove it")
 
 
+def follower_name(i: int) -> str:
+    """The name `swarm up` gives its i-th follower process."""
+    return f"follower-{i}"
+
+
+def faulted_nodes(followers: int, planner: bool, evaluator: bool) -> dict[str, str]:
+    """Name → role of the nodes `swarm up` starts that a fault may apply at (the recorder never)."""
+    return {"leader": "leader", **{follower_name(i): "follower" for i in range(followers)},
+            **({"planner": "planner"} if planner else {}), **({"evaluator": "evaluator"} if evaluator else {})}
+
+
 def launch(cfg: UpConfig, say) -> dict[str, Any]:
     from shared.qtable import SHM_DIR, SharedQTable
     from shared.session import free_port
@@ -257,7 +269,7 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
                                              "--agents", str(cfg.planner_agents), "--budget", str(cfg.planner_budget),
                                              "--mode", cfg.planner_mode, "--alpha", cfg.alpha]))
     for i in range(cfg.followers):
-        specs.append(("follower", f"follower-{i}", [*common, "--node", f"follower-{i}", *connect, *model, "--table",
+        specs.append(("follower", follower_name(i), [*common, "--node", follower_name(i), *connect, *model, "--table",
                                                      table_name, "--count", str(cfg.count), "--first-id",
                                                      str(i * cfg.count), "--alpha", cfg.alpha, "--staleness",
                                                      cfg.staleness]))
@@ -421,17 +433,12 @@ class _Listener:
         self.events: list[tuple[str, dict]] = []
         self.came: dict[str, float] = {}  # node name -> when its liveliness token last appeared (launcher's clock)
 
-        def on_gamma(s):
-            try:
-                self.events.append(("gamma", decode(s.payload.to_bytes(), "gamma", run)))
-            except MessageError:
-                pass
-
-        def on_clock(s):
-            try:
-                self.events.append(("clock", decode(s.payload.to_bytes(), "clock", run)))
-            except MessageError:
-                pass
+        def events_of(schema: str):
+            def on_sample(s):
+                # a malformed message is no progress to show (the nodes count what they reject)
+                with contextlib.suppress(MessageError):
+                    self.events.append((schema, decode(s.payload.to_bytes(), schema, run)))
+            return on_sample
 
         def on_alive(s):
             if s.kind == zenoh.SampleKind.PUT:
@@ -441,16 +448,14 @@ class _Listener:
         spec = SessionSpec(listen=(f"{proto}/127.0.0.1:0",), connect=(endpoint,), config_file=cfg.zenoh_config,
                            override=("mode", "listen", "connect"))
         self.session = zenoh.open(build_config(spec))
-        self.subs = [self.session.declare_subscriber(keys.gamma, on_gamma),
-                     self.session.declare_subscriber(keys.clock, on_clock),
+        self.subs = [self.session.declare_subscriber(keys.gamma, events_of("gamma")),
+                     self.session.declare_subscriber(keys.clock, events_of("clock")),
                      self.session.liveliness().declare_subscriber(f"{keys.base}/alive/**", on_alive, history=True)]
 
     def close(self) -> None:
         for s in self.subs:
-            try:
+            with contextlib.suppress(Exception):  # the session is closed next anyway
                 s.undeclare()
-            except Exception:  # noqa: BLE001 - closing anyway
-                pass
         self.subs.clear()
         self.session.close()
 
