@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from helpers import wait_for
 from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
@@ -46,14 +47,6 @@ def clock(phase: str, tick: int) -> bytes:
 
 def raw(obj: dict) -> bytes:
     return json.dumps(obj).encode()  # allow_nan: NaN is written as the bare token NaN
-
-
-def wait_for(pred, timeout: float, what: str) -> None:
-    t_end = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > t_end:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.02)
 
 
 def read_mcap(path: Path):
