@@ -69,8 +69,8 @@ def _g_many(z1, z2, z3):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--samples", type=int, default=30)
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--samples", type=int, default=30, help="S, sampled successors per cell of the QDP backup")
+    ap.add_argument("--repeat", type=int, default=3, help="timings per kernel; the best is reported")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     res: dict[str, dict[str, float]] = {}

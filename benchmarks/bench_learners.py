@@ -108,9 +108,9 @@ def plan_rate(tr: Trainer, snapshot: np.ndarray, ep0: int, n: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--followers", type=int, default=50_000)
-    ap.add_argument("--planner", type=int, default=200_000)
-    ap.add_argument("--episodes", type=int, default=3)
+    ap.add_argument("--followers", type=int, default=50_000, help="on-line followers per timed batch")
+    ap.add_argument("--planner", type=int, default=200_000, help="planner followers per timed batch")
+    ap.add_argument("--episodes", type=int, default=3, help="timed batches per kernel and thread count")
     ap.add_argument("--warmup", type=int, default=5, help="training episodes before measuring")
     ap.add_argument("--interleave", type=int, default=LearnerConfig.interleave,
                     help="followers flown together per thread by the new kernel")

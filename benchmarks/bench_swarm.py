@@ -133,9 +133,9 @@ def swarm(args: list[str], run: str, out: str, sample: bool = False) -> tuple[di
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--episodes", type=int, default=40)
-    ap.add_argument("--planner-agents", type=int, default=2_000_000)
-    ap.add_argument("--planner-episodes", type=int, default=6)
+    ap.add_argument("--episodes", type=int, default=40, help="episodes of each lockstep swarm")
+    ap.add_argument("--planner-agents", type=int, default=2_000_000, help="N_p, planner agents per pass")
+    ap.add_argument("--planner-episodes", type=int, default=6, help="episodes (one pass each) of every planner run")
     ap.add_argument("--lockstep-runs", type=int, default=3, help="lockstep swarms flown one after the other")
     ap.add_argument("--planner-pairs", type=int, default=3,
                     help="in-process planner runs and planner-node swarms, alternated; the ratio is their median")

@@ -159,8 +159,8 @@ def _cpu_seconds(pid: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--rounds", type=int, default=3000)
-    ap.add_argument("--echoes", type=int, default=5)
+    ap.add_argument("--rounds", type=int, default=3000, help="ping rounds per variant")
+    ap.add_argument("--echoes", type=int, default=5, help="echo processes (as follower processes)")
     a = ap.parse_args()
     res, cpus = {}, {}
     for v in ("none", "json3", "json1", "binary3", "binary2", "binary1"):

@@ -117,7 +117,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--followers", type=int, default=200_000, help="planner followers per timed kernel call")
     ap.add_argument("--sample", type=int, default=50_000, help="followers whose flown steps are the parts' inputs")
-    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--rounds", type=int, default=5, help="timing rounds; medians are reported")
     ap.add_argument("--warmup", type=int, default=5, help="Dyna episodes before measuring")
     args = ap.parse_args()
     cfg = LearnerConfig(algorithm="dyna", alpha="var", followers=5, planner_agents=20_000,
