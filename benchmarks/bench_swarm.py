@@ -95,6 +95,31 @@ def fan_floor(n_echo: int = 5, rounds: int = 3000) -> dict[str, float]:
             "cpu_s_per_round": {**cpu, "all": cpu["pinger"] + n_echo * cpu["echo_mean"]}}
 
 
+def shm_huge() -> str:
+    """The ``huge=`` option of the /dev/shm mount (tmpfs): ``never`` (its default) gives the shared
+    table 4-kB pages, ``within_size`` or ``always`` 2-MB pages (transparent huge pages)."""
+    try:
+        mounts = [line.split() for line in Path("/proc/mounts").read_text().splitlines()]
+    except OSError:
+        return "unknown"
+    opts = [m[3] for m in mounts if len(m) > 3 and m[1] == "/dev/shm"]
+    if not opts:
+        return "unknown"
+    huge = [o.split("=", 1)[1] for o in opts[-1].split(",") if o.startswith("huge=")]  # the last mount wins
+    return huge[0] if huge else "never"
+
+
+def _pmd_mapped_kb(pid: str) -> int:
+    """kB of shared memory this process maps in 2-MB pages (ShmemPmdMapped), 0 if unknown."""
+    try:
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            if line.startswith("ShmemPmdMapped:"):
+                return int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        pass
+    return 0
+
+
 def rss_sampler(run: str, stop: threading.Event, peak: dict) -> None:
     while not stop.is_set():
         for pid in os.listdir("/proc"):
@@ -109,9 +134,10 @@ def rss_sampler(run: str, stop: threading.Event, peak: dict) -> None:
                 st = {k: int(v.split()[0]) for k, v in (line.split(":", 1) for line in
                       Path(f"/proc/{pid}/status").read_text().splitlines()) if k in ("VmRSS", "RssAnon", "RssShmem",
                                                                                        "RssFile")}
+                st["ShmemPmdMapped"] = _pmd_mapped_kb(pid)
             except (OSError, ValueError, IndexError):
                 continue
-            cur = peak.setdefault(name, {"VmRSS": 0, "RssAnon": 0, "RssShmem": 0, "RssFile": 0})
+            cur = peak.setdefault(name, {"VmRSS": 0, "RssAnon": 0, "RssShmem": 0, "RssFile": 0, "ShmemPmdMapped": 0})
             for k, v in st.items():
                 cur[k] = max(cur[k], v)
         time.sleep(0.2)
@@ -142,6 +168,10 @@ def main() -> None:
     a = ap.parse_args()
     out = tempfile.mkdtemp(prefix="bench-swarm-")
     res: dict = {}
+    res["shm_huge"] = shm_huge()
+    print(f"/dev/shm is mounted with huge={res['shm_huge']}: the shared table gets "
+          + ("2-MB pages" if res["shm_huge"] in ("always", "within_size") else "4-kB pages")
+          + " (docs/emulator.md, \"Huge pages\")")
     rtt = zenoh_rtt()
     res["zenoh_rtt"] = rtt
     print(f"Zenoh round trip on loopback: median {rtt['median_s'] * 1e3:.3f} ms, p90 {rtt['p90_s'] * 1e3:.3f} ms "
@@ -245,9 +275,11 @@ def main() -> None:
     max_shm = max((v["RssShmem"] for v in peak.values()), default=0)
     res["memory_kb"] = {"per_node": peak, "sum_private_kb": total_anon, "shared_table_kb_max_mapped": max_shm,
                         "swarm_total_kb": total_anon + max_shm}
-    print("resident memory per node (peak, kB): private (RssAnon), shared (RssShmem):")
+    print("resident memory per node (peak, kB): private (RssAnon), shared (RssShmem), of it in 2-MB pages "
+          "(ShmemPmdMapped):")
     for name, v in sorted(peak.items()):
-        print(f"  {name:12s} private {v['RssAnon']:>8,}  shared {v['RssShmem']:>8,}")
+        print(f"  {name:12s} private {v['RssAnon']:>8,}  shared {v['RssShmem']:>8,}  in 2-MB pages "
+              f"{v['ShmemPmdMapped']:>8,}")
     print(f"whole swarm: {total_anon:,} kB private + {max_shm:,} kB of shared table counted once "
           f"= {total_anon + max_shm:,} kB (one table is {61 * 61 * 24 * 5 * 5 * 9 * 4 // 1024:,} kB)")
     print(json.dumps(res))

@@ -23,7 +23,7 @@ from typing import Any
 
 import zenoh
 
-from shared.faults import FaultConfig, ReceivingLinks, load_config
+from shared.faults import FaultConfig, ReceivingLinks, load_config, rules_for_other_runs
 from shared.keys import Keys, check_node, check_run
 from shared.messages import LINKS_PER_MESSAGE, WIRES, MessageError, decode, encode, encode_wire
 from shared.session import open_session, spec_from
@@ -66,13 +66,17 @@ def add_common(p: argparse.ArgumentParser, role: str) -> None:
                         "default: env FLOCK_FAULTS). The recorder is never faulted.")
 
 
-def load_faults(source: str | None) -> FaultConfig:
-    """The fault configuration of ``--faults`` (or ``FLOCK_FAULTS``); a bad one ends the
-    process with a clear message before anything starts."""
+def load_faults(source: str | None, run: str | None = None) -> FaultConfig:
+    """The fault configuration of ``--faults`` (or ``FLOCK_FAULTS``); a bad one is a ValueError
+    that names it, which ``swarm node`` turns into one line and exit status 2, before anything
+    starts."""
     try:
-        return load_config(source)
+        cfg = load_config(source)
+        if run is not None and (other := rules_for_other_runs(cfg, run)):
+            raise ValueError("; ".join(other))
+        return cfg
     except (ValueError, OSError) as exc:
-        raise SystemExit(f"bad fault configuration: {exc}") from None
+        raise ValueError(f"bad fault configuration: {exc}") from None
 
 
 def wire_of(flag: str | None, env: dict[str, str] | None = None) -> str:
@@ -80,7 +84,7 @@ def wire_of(flag: str | None, env: dict[str, str] | None = None) -> str:
     env = os.environ if env is None else env
     wire = flag or env.get("FLOCK_WIRE") or "binary"
     if wire not in WIRES:
-        raise SystemExit(f"FLOCK_WIRE must be one of {', '.join(WIRES)}, got {wire!r}")
+        raise ValueError(f"FLOCK_WIRE must be one of {', '.join(WIRES)}, got {wire!r}")
     return wire
 
 
@@ -143,7 +147,7 @@ class Node:
         self.run = check_run(args.run)
         self.name = check_node(args.node or f"{role}-{os.getpid()}")
         self.keys = Keys(self.run)
-        self.faults = load_faults(getattr(args, "faults", None))
+        self.faults = load_faults(getattr(args, "faults", None), args.run)
         self.wire = wire_of(getattr(args, "wire", None))
         spec = spec_from(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect, args.zenoh_config)
         self.session = open_session(spec)

@@ -127,7 +127,10 @@ def check_args(args: argparse.Namespace) -> None:
             bad(f"--checkpoint: {str(ck)!r} is a directory")
         if not os.access(ck.parent, os.W_OK | os.X_OK):
             bad(f"--checkpoint: cannot write into {str(ck.parent)!r}")
-    load_faults(getattr(args, "faults", None))  # a bad one ends the process here, with a clear message
+    try:
+        load_faults(getattr(args, "faults", None), args.run)  # a bad one ends the process here, clearly
+    except ValueError as exc:
+        bad(str(exc))
 
 
 def open_table(name: str, run: str, *, create: bool, resume: bool, checkpoint: str | None):

@@ -248,13 +248,25 @@ def _intersects(p: list[str], t: list[str | None], i: int = 0, j: int = 0) -> bo
     return (t[j] is None or fnmatch.fnmatchcase(t[j], p[i])) and _intersects(p, t, i + 1, j + 1)
 
 
-def matches_some_message_key(pattern: str) -> bool:
-    """Whether a key expression can match the key of some message of some run (``shared.keys``)."""
+def matches_some_message_key(pattern: str, run: str | None = None) -> bool:
+    """Whether a key expression can match the key of some message of some run (``shared.keys``),
+    or of run ``run`` if it is given."""
     from .keys import DATA_KEYS, ROOT
 
     segs = pattern.split("/")
-    return any(_intersects(segs, [ROOT, None, *(None if x == "*" else x for x in rel.split("/"))])
+    return any(_intersects(segs, [ROOT, run, *(None if x == "*" else x for x in rel.split("/"))])
                for rel in DATA_KEYS)
+
+
+def rules_for_other_runs(config: FaultConfig, run: str | None) -> list[str]:
+    """The rules of ``config`` whose key names a run other than ``run`` (None: a run id not yet
+    known, drawn at random, which no key can name): they would fault nothing in this swarm."""
+    out = []
+    for i, r in enumerate(config.rules):
+        if not matches_some_message_key(r.pattern, run if run else "\0"):
+            out.append(f"[[link]] #{i} ({r.label}): key {r.pattern!r} names another run than this swarm's "
+                       + (f"({run})" if run else "(its run id is drawn at random: give it with --run)"))
+    return out
 
 
 @dataclass(frozen=True)
@@ -336,7 +348,10 @@ def parse_config(data: dict[str, Any]) -> FaultConfig:
         if bad:
             raise ValueError(f"[[link]] #{i}: unknown settings {sorted(bad)}; known: {sorted(_FAULT_FIELDS)}, "
                              "receiver")
-        faults = LinkFaults(**t)
+        try:
+            faults = LinkFaults(**t)
+        except ValueError as exc:
+            raise ValueError(f"[[link]] #{i} ({sel}): {exc}") from None
         if not matches_some_message_key(pattern):
             from .keys import DATA_KEYS
 
@@ -354,8 +369,52 @@ def parse_config(data: dict[str, Any]) -> FaultConfig:
         if twin is not None:
             raise ValueError(f"[[link]] #{i} ({sel}) can never apply: [[link]] #{twin} names the same links, and the "
                              "first rule that matches a link is the one that applies")
+        shadows = _shadowing(rules, pattern, receiver)
+        if shadows:
+            raise ValueError(f"[[link]] #{i} ({sel}) can never apply: every link it names is named by "
+                             + ", ".join(f"[[link]] #{j} ({rules[j].label})" for j in shadows)
+                             + " before it, and the first rule that matches a link is the one that applies")
         rules.append(FaultRule(pattern, faults, receiver, sel))
     return FaultConfig(seed=seed, rules=tuple(rules))
+
+
+def _link_classes() -> list[tuple[list[str | None], str]]:
+    """Every kind of link a swarm has: (key template, None for one segment; receiving role)."""
+    out = []
+    for key, role in ROLE_PAIRS.values():
+        for r in (("follower", "planner", "evaluator") if role is None else (role,)):
+            out.append(([None if x == "*" else x for x in key.split("/")], r))
+    return out
+
+
+def _covers(p: list[str], t: list[str | None], i: int = 0, j: int = 0) -> bool:
+    """Whether pattern segments ``p`` match *every* key of template ``t`` (None: any one segment)."""
+    if i == len(p):
+        return j == len(t)
+    if p[i] == "**":
+        return any(_covers(p, t, i + 1, jj) for jj in range(j, len(t) + 1))
+    if j == len(t):
+        return False
+    ok = p[i] == "*" if t[j] is None else fnmatch.fnmatchcase(t[j], p[i])
+    return ok and _covers(p, t, i + 1, j + 1)
+
+
+def _shadowing(earlier: list[FaultRule], pattern: str, receiver: str | None) -> list[int]:
+    """The earlier rules that, between them, name every link a new rule (``pattern`` at
+    ``receiver``) can name, each kind of link (:func:`_link_classes`) wholly by one of them; []
+    if some link of the new rule is left to it. A glob of node names covers no kind wholly (its
+    nodes' roles are not known here), and neither does a key naming one run, node or follower."""
+    segs = pattern.split("/")
+    by: list[int] = []
+    for tmpl, role in _link_classes():
+        if not _intersects(segs, tmpl) or (receiver is not None and receiver in RECEIVER_ROLES and receiver != role):
+            continue  # not a link of the new rule (a glob of node names may be at any role)
+        j = next((j for j, r in enumerate(earlier) if _covers(r.pattern.split("/"), tmpl)
+                  and (r.receiver is None or r.receiver == role)), None)
+        if j is None:
+            return []
+        by.append(j)
+    return sorted(set(by))
 
 
 def received_through_a_link(pattern: str, receiver: str | None = None) -> bool:

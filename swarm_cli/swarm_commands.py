@@ -150,14 +150,14 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
             load_policy(baseline)
     except (ValueError, PolicyFileError) as exc:
         raise click.BadParameter(str(exc)) from None
-    from shared.faults import load_config, unmatched_receivers
+    from shared.faults import load_config, rules_for_other_runs, unmatched_receivers
 
     from .swarm_up import faulted_nodes
 
     try:
         fault_cfg = load_config(faults)  # --faults, or FLOCK_FAULTS, which every node inherits
-        if unmatched := unmatched_receivers(fault_cfg, faulted_nodes(followers, planner_agents > 0,
-                                                                     not no_evaluator)):
+        unmatched = unmatched_receivers(fault_cfg, faulted_nodes(followers, planner_agents > 0, not no_evaluator))
+        if unmatched := unmatched + rules_for_other_runs(fault_cfg, run_id or None):
             raise ValueError("; ".join(unmatched))
     except (ValueError, OSError) as exc:
         raise click.BadParameter(f"{exc}", param_hint="--faults" if faults else "FLOCK_FAULTS") from None

@@ -220,7 +220,7 @@ def test_bad_leader_options_fail_before_anything_starts(argv, message, capsys):
     with pytest.raises(SystemExit) as exc:
         leader.run_from_args(_leader_args(*argv))
     assert message in str(exc.value) + capsys.readouterr().err
-    assert exc.value.code not in (0, None)
+    assert exc.value.code == 2  # a bad argument, as every node's
     assert set(os.listdir(SHM_DIR)) == before  # no table was created
 
 

@@ -4,11 +4,16 @@ latency shifts, bursts, reordering, duplication, and configuration errors."""
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 from scipy import stats
 
 from shared.faults import FaultyLink, LinkFaults, key_matches, load_config, parse_config
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _run(link: FaultyLink, n: int, until_extra: float = 100.0) -> list[tuple[float, int]]:
@@ -173,6 +178,22 @@ def test_a_link_delayed_in_ticks_is_told_from_one_in_ms_or_a_lossy_one():
      "[[link]] #1 (follower->leader) can never apply: [[link]] #0 names the same links"),
     ('[[link]]\nkey = "flock/*/clock"\nreceiver = "f1"\nloss = 0.1\n[[link]]\nkey = "flock/*/clock"\n'
      'receiver = "f1"\nduplicate = 0.5', "#1 (flock/*/clock) can never apply"),
+    # ... and so is one whose every link an earlier, broader rule names
+    ('[[link]]\nkey = "flock/*/follower/*/ack"\nloss = 0.1\n[[link]]\nlink = "follower->leader"\nloss = 0.5',
+     "[[link]] #1 (follower->leader) can never apply: every link it names is named by [[link]] #0 "
+     "(flock/*/follower/*/ack)"),
+    ('[[link]]\nlink = "leader->all"\nloss = 0.1\n[[link]]\nkey = "flock/*/clock"\nreceiver = "follower"\nloss = 0.5',
+     "#1 (flock/*/clock) can never apply: every link it names is named by [[link]] #0 (leader->all)"),
+    ('[[link]]\nlink = "leader->all"\nloss = 0.1\n[[link]]\nkey = "flock/*/clock"\nreceiver = "follower-1"\n'
+     'loss = 0.5', "#1 (flock/*/clock) can never apply"),
+    ('[[link]]\nlink = "follower->leader"\n[[link]]\nlink = "follower->planner"\n[[link]]\n'
+     'key = "flock/*/follower/*/*"\nloss = 0.5',
+     "named by [[link]] #0 (follower->leader), [[link]] #1 (follower->planner)"),
+    ('[[link]]\nkey = "flock/**"\nloss = 0.1\n[[link]]\nlink = "leader->follower"\nlatency = 2',
+     "#1 (leader->follower) can never apply"),
+    # a setting out of range names its rule
+    ('[[link]]\nlink = "leader->follower"\n[[link]]\nlink = "follower->leader"\nloss = 1.5',
+     "[[link]] #1 (follower->leader): loss must be a probability"),
     # keys that no node receives through a link (at that role): they would fault nothing
     ('[[link]]\nkey = "flock/*/follower/*/ack"\nreceiver = "follower"\nloss = 0.1',
      "no node receives 'flock/*/follower/*/ack' at follower through a link"),
@@ -197,11 +218,22 @@ def test_a_receiver_that_is_no_node_of_the_swarm_is_named():
                       '[[link]]\nkey = "flock/*/clock"\nreceiver = "follower-1*"\nloss = 0.1\n'
                       '[[link]]\nkey = "flock/*/clock"\nreceiver = "follower-7"\nloss = 0.1\n'
                       '[[link]]\nkey = "flock/*/clock"\nreceiver = "planner"\nloss = 0.1\n'
-                      '[[link]]\nkey = "flock/*/eval/gamma"\n'
-                      '[[link]]\nlink = "evaluator->leader"\nloss = 0.2')
+                      '[[link]]\nkey = "flock/*/follower/follower-0/ack"\n'
+                      '[[link]]\nlink = "follower->leader"\nloss = 0.2')
     bad = unmatched_receivers(cfg, nodes)
     assert len(bad) == 2 and "#0" in bad[0] and "'folower-*'" in bad[0] and "#2" in bad[1]
     assert unmatched_receivers(load_config(""), nodes) == []
+
+
+def test_a_later_rule_that_still_names_some_link_of_its_own_is_accepted():
+    """Rules after a broader one that leave it links of its own (another receiver, a narrower
+    earlier rule, one follower exempted first) apply there, so they are not refused."""
+    for text in ('[[link]]\nkey = "flock/*/clock"\nreceiver = "follower"\nloss = 0.1\n[[link]]\nlink = "leader->all"',
+                 '[[link]]\nkey = "flock/*/follower/f0/ack"\nloss = 0.1\n[[link]]\nlink = "follower->leader"',
+                 '[[link]]\nkey = "flock/*/clock"\nreceiver = "follower-1"\n[[link]]\nlink = "leader->all"\nloss = 0.2',
+                 '[[link]]\nkey = "flock/r7/clock"\n[[link]]\nlink = "leader->all"\nloss = 0.2',
+                 '[[link]]\nlink = "leader->all"\nreceiver = "planner"\n[[link]]\nkey = "flock/**"\nloss = 0.2'):
+        assert len(load_config(text).rules) == 2, text
 
 
 def test_keys_received_through_links_are_accepted_at_their_receivers():
@@ -212,3 +244,29 @@ def test_keys_received_through_links_are_accepted_at_their_receivers():
     assert received_through_a_link("flock/**") and received_through_a_link("flock/*/clock", "evaluator")
     assert received_through_a_link("flock/*/follower/*/transition", "follower-1*")  # a glob: by the key alone
     assert not received_through_a_link("flock/*/leader/state", "planner")  # its ticks only, never faulted
+
+
+def test_a_rule_for_another_run_is_named():
+    """A key naming a run fault nothing in a swarm of another run (or one whose id is drawn at
+    random): swarm up and every node refuse it (rules_for_other_runs)."""
+    from nodes.common import load_faults
+    from shared.faults import rules_for_other_runs
+
+    cfg = load_config('[[link]]\nkey = "flock/rf5/follower/*/ack"\nloss = 0.9\n[[link]]\nlink = "leader->all"\n'
+                      '[[link]]\nkey = "flock/*/follower/f0/transition"\nloss = 0.5')
+    assert rules_for_other_runs(cfg, "rf5") == []
+    (bad,) = rules_for_other_runs(cfg, "rf4")
+    assert bad.startswith("[[link]] #0 (flock/rf5/follower/*/ack)") and "(rf4)" in bad
+    (bad,) = rules_for_other_runs(cfg, None)
+    assert "drawn at random: give it with --run" in bad
+    with pytest.raises(ValueError, match="bad fault configuration: .*names another run"):
+        load_faults('[[link]]\nkey = "flock/rf5/clock"\nloss = 0.1', "rf4")
+    assert load_faults('[[link]]\nkey = "flock/rf5/clock"\nloss = 0.1', "rf5").rules
+
+
+def test_swarm_up_refuses_a_rule_for_another_run_before_it_launches():
+    faults = '[[link]]\nkey = "flock/rf5/follower/*/ack"\nloss = 0.9'
+    for run in (["--run", "rf4"], []):
+        res = subprocess.run([sys.executable, "-m", "swarm_cli.main", "up", "--episodes", "1", *run, "--faults",
+                              faults], capture_output=True, text=True, timeout=120, cwd=REPO)
+        assert res.returncode == 2 and "names another run" in res.stderr, res.stderr

@@ -200,7 +200,8 @@ def test_a_node_refuses_a_bad_configuration_before_it_starts():
     res = subprocess.run([sys.executable, "-m", "swarm_cli.main", "node", "planner", "--run", "bad", "--table",
                           "flocking-none", "--faults", '[[link]]\nkey = "flock/*/nothing"\n'],
                          capture_output=True, text=True, timeout=120, cwd=REPO)
-    assert res.returncode != 0 and "bad fault configuration" in res.stderr and "matches no message key" in res.stderr
+    assert res.returncode == 2 and "bad fault configuration" in res.stderr and "matches no message key" in res.stderr
+    assert res.stderr.startswith("swarm node planner: error: ")
     res = subprocess.run([sys.executable, "-m", "swarm_cli.main", "up", "--episodes", "1", "--faults",
                           "loss = 2"], capture_output=True, text=True, timeout=120, cwd=REPO)
     assert res.returncode == 2 and "unknown fault settings" in res.stderr

@@ -402,7 +402,7 @@ def test_the_wire_comes_from_the_flag_then_the_environment():
     assert wire_of(None, {}) == "binary"
     assert wire_of(None, {"FLOCK_WIRE": "json"}) == "json"
     assert wire_of("binary", {"FLOCK_WIRE": "json"}) == "binary"
-    with pytest.raises(SystemExit, match="FLOCK_WIRE"):
+    with pytest.raises(ValueError, match="FLOCK_WIRE"):
         wire_of(None, {"FLOCK_WIRE": "pickle"})
 
 
