@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from swarm.params import seed_arg
+
 
 def main(argv: list[str] | None = None) -> int:
     head, body = __doc__.split("\n\n")[:2]
@@ -29,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=60, help="Episodes of each run.")
     ap.add_argument("--planner-agents", type=int, default=50_000, help="Planner agents per episode in both runs.")
     ap.add_argument("--followers", type=int, default=5, help="On-line followers: follower processes of the swarm.")
-    ap.add_argument("--seed", type=int, default=0, help="Seed of both runs.")
+    ap.add_argument("--seed", type=seed_arg, default=0, help="Seed of both runs.")
     ap.add_argument("--out", type=Path, default=Path("results/equivalence"),
                     help="Folder for the curves (PNG), the tables and the runs.")
     ap.add_argument("--concurrent", dest="plan_barrier", action="store_false",

@@ -14,6 +14,9 @@ import sys
 
 from scipy import stats
 
+from evaluation.lossy import MAX_LATENCY
+from swarm.params import seed_arg
+
 
 def grid_policies(qdp: str, learned: str) -> dict:
     """The two policies of the grid: F_DP(6) of the QDP file ``qdp`` and the learned ``learned``
@@ -212,6 +215,8 @@ def _list_of(kind, what: str, ok):
             raise argparse.ArgumentTypeError(f"{text!r}: expected {what}, comma-separated") from None
         if not values or not all(ok(v) for v in values):
             raise argparse.ArgumentTypeError(f"{text!r}: expected {what}, comma-separated")
+        if len(set(values)) < len(values):
+            raise argparse.ArgumentTypeError(f"{text!r}: a value is given twice")
         return values
     return parse
 
@@ -223,9 +228,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--losses", type=_list_of(float, "loss probabilities in [0, 1)", lambda v: 0 <= v < 1),
                     default="0,0.1,0.2,0.3,0.5",
                     help="Loss probabilities of the grid, comma-separated (default: %(default)s).")
-    ap.add_argument("--latencies", type=_list_of(int, "latencies in ticks >= 0", lambda v: v >= 0),
+    ap.add_argument("--latencies", type=_list_of(int, f"latencies in ticks, 0..{MAX_LATENCY}",
+                                                 lambda v: 0 <= v <= MAX_LATENCY),
                     default="0,1,2,5", help="Latencies of the grid in ticks, comma-separated (default: %(default)s).")
-    ap.add_argument("--seed", type=int, default=0, help="Seed of the loss draws (default: %(default)s).")
+    ap.add_argument("--seed", type=seed_arg, default=0, help="Seed of the loss draws (default: %(default)s).")
     a = ap.parse_args(argv)
     from swarm_cli.storage import PolicyFileError
 

@@ -24,6 +24,7 @@ import numpy as np
 from swarm.cost import g as cost_g
 from swarm.grid import pos_index, psi_index
 from swarm.kinematics import fly
+from swarm.params import SEED_MAX
 from swarm.policy import check_policy
 from swarm.staleness import HOLD, STRATEGIES, dead_reckon, nominal_rows
 from swarm.state import absolute, relative
@@ -71,6 +72,10 @@ def fly_lossy(policy, received, latency, strategy, mean_rows, z0, roll0, speed, 
     return out
 
 
+MAX_LATENCY = 1000
+"""Longest latency of a lossy link [ticks]."""
+
+
 @dataclass
 class LossyLink:
     loss: float = 0.0
@@ -81,8 +86,10 @@ class LossyLink:
     def __post_init__(self) -> None:
         if not 0.0 <= self.loss < 1.0:
             raise ValueError(f"loss must be in [0, 1), got {self.loss!r}")
-        if not (isinstance(self.latency, int) and 0 <= self.latency <= 1000):
-            raise ValueError(f"latency must be an int number of ticks >= 0, got {self.latency!r}")
+        if not (isinstance(self.latency, int) and 0 <= self.latency <= MAX_LATENCY):
+            raise ValueError(f"latency must be an int number of ticks in 0..{MAX_LATENCY}, got {self.latency!r}")
+        if not (isinstance(self.seed, int) and 0 <= self.seed <= SEED_MAX):
+            raise ValueError(f"seed must be an int in 0..{SEED_MAX}, got {self.seed!r}")
         if self.strategy not in STRATEGIES:
             raise ValueError(f"strategy must be one of {sorted(STRATEGIES)}, got {self.strategy!r}")
 

@@ -119,9 +119,10 @@ def train_lossy(model: Model, cfg: LearnerConfig, evaluator, faults: LinkFaults 
         updates.append(n_up)
         done = e + 1
         if done == 1 or done % max(1, cfg.episodes // 20) == 0 or done == cfg.episodes:
-            last = curve[-1]["gamma_ave"] if curve else float("nan")
+            # the curve's latest point, measured at the start of its episode (every stride-th)
+            last = f"{curve[-1]['gamma_ave']:8.3f} at the start of episode {curve[-1]['episode']}" if curve else "-"
             el = time.perf_counter() - t0
-            say(f"  {label:>24s} episode {done:5d}/{cfg.episodes}  Γ_Ave {last:8.3f}  updates {n_up:,}  "
+            say(f"  {label:>24s} episode {done:5d}/{cfg.episodes} flown  Γ_Ave {last}  updates {n_up:,}  "
                 f"[{el:.0f} s, ~{el / done * (cfg.episodes - done):.0f} s left]")
     else:
         e = cfg.episodes

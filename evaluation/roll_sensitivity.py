@@ -16,6 +16,8 @@ import argparse
 import json
 import time
 
+from swarm.params import seed_arg
+
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
@@ -24,7 +26,7 @@ def main(argv: list[str] | None = None) -> int:
                                                        "the reference of the t-tests (8 is the project's choice).")
     ap.add_argument("--backups", type=int, default=6, help="N: F_DP(1..N).")
     ap.add_argument("--samples", type=int, default=10, help="S: sampled successors per (state, action).")
-    ap.add_argument("--seed", type=int, default=0, help="Seed of QDP's successor samples.")
+    ap.add_argument("--seed", type=seed_arg, default=0, help="Seed of QDP's successor samples.")
     a = ap.parse_args(argv)
     try:
         omegas = [float(x) for x in a.omega.split(",")]

@@ -27,6 +27,7 @@ from shared.faults import FaultConfig, ReceivingLinks, load_config, rules_for_ot
 from shared.keys import Keys, check_node, check_run
 from shared.messages import LINKS_PER_MESSAGE, WIRES, MessageError, decode, encode, encode_wire
 from shared.session import open_session, spec_from
+from swarm.params import seed_arg
 
 PUB_QOS = {"congestion_control": zenoh.CongestionControl.BLOCK}
 """Publishers block rather than drop when a subscriber falls behind: the emulated links are
@@ -62,8 +63,8 @@ def add_common(p: argparse.ArgumentParser, role: str) -> None:
                         "documented binary layout (default) or JSON; every node reads both (docs/emulator.md, "
                         "shared/binary.py); env FLOCK_WIRE.")
     p.add_argument("--faults", default=None,
-                   help="Faults injected where this node receives (TOML file or inline TOML, see shared/faults.py; "
-                        "default: env FLOCK_FAULTS). The recorder is never faulted.")
+                   help="Faults injected where this node receives (TOML file or inline TOML; docs/emulator.md, "
+                        "\"Faults on any link\"; default: env FLOCK_FAULTS). The recorder is never faulted.")
 
 
 def load_faults(source: str | None, run: str | None = None) -> FaultConfig:
@@ -86,19 +87,6 @@ def wire_of(flag: str | None, env: dict[str, str] | None = None) -> str:
     if wire not in WIRES:
         raise ValueError(f"FLOCK_WIRE must be one of {', '.join(WIRES)}, got {wire!r}")
     return wire
-
-
-def seed_arg(text: str) -> int:
-    """An argparse type: a seed, an integer in 0..SEED_MAX."""
-    from swarm.params import SEED_MAX
-
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if not 0 <= v <= SEED_MAX:
-        raise argparse.ArgumentTypeError(f"must be in 0..{SEED_MAX}, got {v}")
-    return v
 
 
 def add_model_args(p: argparse.ArgumentParser) -> None:

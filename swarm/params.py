@@ -17,6 +17,19 @@ SEED_MAX = 2 ** 32 - 1
 integers (``swarm.rng``), and every command and node refuses a larger one up front."""
 
 
+def seed_arg(text: str) -> int:
+    """An argparse type: a seed, an integer in 0..SEED_MAX."""
+    import argparse
+
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if not 0 <= v <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"must be in 0..{SEED_MAX}, got {v}")
+    return v
+
+
 def _check(cond: bool, msg: str) -> None:
     if not cond:
         raise ValueError(msg)

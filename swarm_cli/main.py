@@ -420,10 +420,12 @@ def train(algorithm, alpha, model_name, followers, planner_agents, planner_budge
 @click.argument("experiment", type=click.Choice(["exp1", "exp2", "exp3"]))
 @click.option("--quick", is_flag=True,
               help="Scaled down (5,000 followers, planners of 5,000/20,000, 40 episodes, F_DP(1..10)): about a "
-                   "minute (exp1 28 s, exp2 40 s here).")
+                   "minute (exp1 28 s, exp2 40 s here); exp3: a loss {0, 0.5} × latency {0, 5} grid, and learning "
+                   "with 5,000 followers × 40 episodes, Γ every 2.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("results"),
               show_default=True, help="Results folder (runs, tables, figures); finished runs are reused.")
-@click.option("--seed", type=click.IntRange(0, SEED_MAX), default=0, show_default=True, help="Seed of every learner.")
+@click.option("--seed", type=click.IntRange(0, SEED_MAX), default=0, show_default=True,
+              help="Seed of every learner (in exp3 also of the loss draws).")
 @click.option("--episodes", type=click.IntRange(1), default=None, help="Override the episodes per learner.")
 @click.option("--stride", type=click.IntRange(1), default=None,
               help="Measure Γ_Ave every STRIDE episodes (default: 1 at full scale, as the thesis; 2 with --quick).")
@@ -493,6 +495,15 @@ def reproduce(experiment, quick, out_dir, seed, episodes, stride, threads, start
         if not (qdp_path.exists() and learned.exists()):
             raise click.ClickException(f"exp3 flies the policies of exp1 ({qdp_path}, {learned}); run "
                                        f"`swarm reproduce exp1{' --quick' if quick else ''} --out {out_dir}` first")
+        from .storage import read_meta
+
+        src_meta = read_meta(learned)
+        if src_meta.get("interrupted"):  # as exp2 refuses its start: an unfinished policy is not exp1's F_Q(var)
+            total = (src_meta.get("learner") or {}).get("episodes", "?")
+            raise click.ClickException(f"{learned}, which exp3 flies, is an interrupted run "
+                                       f"({src_meta.get('episodes_done', '?')} of {total} episodes): run "
+                                       f"`swarm reproduce exp1{' --quick' if quick else ''} --out {out_dir}` first, "
+                                       "which finishes it")
         losses, lats = ([0.0, 0.5], [0, 5]) if quick else ([0.0, 0.1, 0.2, 0.3, 0.5], [0, 1, 2, 5])
         from evaluation.exp3 import learning_conflicts
 

@@ -103,7 +103,8 @@ class _NodeHelp(argparse.RawDescriptionHelpFormatter):
               help="Lockstep: the longest a tick waits for the followers' acknowledgements [s].")
 @click.option("--faults", default=None,
               help="Fault configuration (TOML file or inline TOML; default: env FLOCK_FAULTS), given to every node "
-                   "and applied where each receives (shared/faults.py); the recorder is never faulted.")
+                   "and applied where each receives (docs/emulator.md, 'Faults on any link'); the recorder is never "
+                   "faulted.")
 @click.option("--zenoh-config", "zenoh_config", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               default=None, help="A Zenoh config file (TLS, authentication, ...) given to every node unchanged, but "
                                  "for the loopback endpoints the launcher assigns (in the file's protocol, e.g. tls).")

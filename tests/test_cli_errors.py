@@ -350,8 +350,11 @@ def test_analyze_of_a_recording_with_no_message_is_an_error(content, why, tmp_pa
 
 @pytest.mark.parametrize("args, words", [
     (["--qdp", "none.npz", "--learned", "none2.npz"], "no such policy file: none.npz"),
-    (["--qdp", "x", "--learned", "y", "--latencies", "1.5"], "expected latencies in ticks >= 0"),
+    (["--qdp", "x", "--learned", "y", "--latencies", "1.5"], "expected latencies in ticks, 0..1000"),
     (["--qdp", "x", "--learned", "y", "--losses", "1"], "expected loss probabilities in [0, 1)"),
+    (["--qdp", "x", "--learned", "y", "--latencies", "0,2000"], "expected latencies in ticks, 0..1000"),
+    (["--qdp", "x", "--learned", "y", "--seed", "-1"], "argument --seed: must be in 0.."),
+    (["--qdp", "x", "--learned", "y", "--losses", "0.1,0.1"], "'0.1,0.1': a value is given twice"),
 ])
 def test_the_exp3_module_refuses_mistakes_in_one_line(args, words, tmp_path):
     r = subprocess.run([sys.executable, "-m", "evaluation.exp3", *args], capture_output=True, text=True, timeout=120,

@@ -94,6 +94,25 @@ def test_exp2_refuses_an_interrupted_start_and_its_runs_record_the_table_they_st
     assert any("is an interrupted run (7 of 40 episodes)" in f for f in found), found
 
 
+def test_exp3_refuses_an_interrupted_f_q_var_of_exp1(out, tmp_path):
+    """exp3 flies exp1's F_Q(var): an interrupted one (a Ctrl-C during exp1) is not that policy, and
+    exp3 says so and stops, as exp2 does for its start, before it flies anything."""
+    import shutil
+
+    from swarm_cli.storage import load_q, save_q
+
+    d, _ = out
+    copy = tmp_path / "res"
+    (copy / "exp1" / "runs").mkdir(parents=True)
+    shutil.copy(d / "exp1" / "qdp_M1.npz", copy / "exp1" / "qdp_M1.npz")
+    q, meta = load_q(d / "exp1" / "runs" / "Q_var.npz")
+    save_q(copy / "exp1" / "runs" / "Q_var.npz", q, {**meta, "interrupted": True, "episodes_done": 2})
+    r = _swarm("reproduce", "exp3", "--quick", "--episodes", "2", "--out", str(copy))
+    assert r.returncode == 1 and "is an interrupted run (2 of 3 episodes)" in r.stderr, r.stderr[-2000:]
+    assert f"`swarm reproduce exp1 --quick --out {copy}` first" in r.stderr
+    assert not (copy / "exp3").exists()
+
+
 def test_a_ctrl_c_during_qdp_stops_it_after_the_current_backup_and_keeps_nothing(tmp_path):
     import dataclasses
 
