@@ -22,6 +22,8 @@ from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Any
 
+from shared.faults import COUNTERS
+
 from .recording import Recording, TopicData, read_recording, read_recordings
 
 __all__ = ["Recording", "TopicData", "analyze", "clock_flights", "episode_coverage", "episode_paths", "format_report",
@@ -353,25 +355,40 @@ def analyze(path: str | Path | Recording | list[str | Path], out_dir: str | Path
 
 
 def link_table(rec: Recording) -> list[dict[str, Any]]:
-    """Every link of the run as its receiver last reported it: one row per (receiving node,
+    """Every link of the run as its receivers last reported it: one row per (receiving node,
     key) with the counters of ``link_counts`` (offered, dropped, delivered, duplicated,
-    reordered, delayed, pending, seen_duplicates, seen_out_of_order), and ``node``, ``role``,
-    ``seed``, ``final`` (from the node's last report, made as it left), ``recorded`` (messages
-    of that key in the recording: what was sent, as the never-faulted recorder received it),
-    ``loss_rate`` (dropped / offered) and ``balanced`` (offered − dropped + duplicated =
-    delivered + pending, which every consistent report satisfies)."""
-    latest: dict[tuple[str, str], dict[str, Any]] = {}
+    reordered, delayed, pending, seen_duplicates, seen_out_of_order, exempt), and ``node``,
+    ``role``, ``seed``, ``final`` (every process of the node made its report as it left),
+    ``processes`` (the node's processes that reported the link: more than one if it was
+    restarted, each counting afresh, so the row sums the last report of each), ``unfinished``
+    (of them, those without a report made as they left: a killed process, whose counts since its
+    last report, at most a second's, are missing), ``recorded`` (messages of that key in the
+    recording: what was sent, as the never-faulted recorder received it), ``loss_rate`` (dropped
+    / offered: exempt messages, which bypass the faults, are not offered) and ``balanced``
+    (offered − dropped + duplicated = delivered + pending, which every consistent report
+    satisfies). Reports without a pid (recordings made before 2026-12-14) count as one process."""
+    latest: dict[tuple[str, str, Any], dict[str, Any]] = {}
     for td in rec.topics.values():
         if td.schema != "link_counts":
             continue
         for _, m in td.messages:
             for row in m.get("links", ()):
-                k = (m["node"], row["key"])
+                k = (m["node"], row["key"], m.get("pid"))
                 if k in latest and latest[k]["final"] and not m["final"]:
-                    continue  # the report made as the node left is its last word
-                latest[k] = {**row, "node": m["node"], "role": m["role"], "seed": m["seed"], "final": m["final"]}
+                    continue  # the report made as the process left is its last word
+                latest[k] = {"exempt": 0, **row, "node": m["node"], "role": m["role"], "seed": m["seed"],
+                             "final": m["final"]}
+    by_link: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for (node, key, _), r in latest.items():
+        by_link[(node, key)].append(r)
     out = []
-    for (_, key), r in sorted(latest.items()):
+    for (_, key), reps in sorted(by_link.items()):
+        r = dict(reps[-1])
+        for c in (*COUNTERS, "pending", "seen_duplicates", "seen_out_of_order", "exempt"):
+            r[c] = sum(x[c] for x in reps)
+        r["processes"] = len(reps)
+        r["unfinished"] = sum(not x["final"] for x in reps)
+        r["final"] = r["unfinished"] == 0
         td = rec.topics.get(key)
         r["recorded"] = len(td.messages) if td is not None else 0
         r["loss_rate"] = r["dropped"] / r["offered"] if r["offered"] else None
@@ -571,7 +588,12 @@ def _format_links(links: list[dict[str, Any]], runs: list[str]) -> list[str]:
         for r in faulted:
             loss = "-" if r["loss_rate"] is None else f"{100 * r['loss_rate']:.1f}%"
             flag = "" if r["balanced"] else "  UNBALANCED"
-            flag += "" if r["final"] else "  (no final report)"
+            if r["processes"] > 1:
+                flag += f"  (restarted: {r['processes']} processes summed"
+                flag += f", {r['unfinished']} without a final report)" if r["unfinished"] else ")"
+            elif not r["final"]:
+                flag += "  (no final report)"
+            flag += f"  (+{r['exempt']} exempt)" if r["exempt"] else ""
             lines.append(f"{r['node']:<{wn}}  {rel(r['key']):<{w}}  {r['rule']:<{wr}} {r['unit']:<5} "
                          f"{r['offered']:>7} {r['recorded']:>8} {r['dropped']:>7} {loss:>6} {r['duplicated']:>5} "
                          f"{r['reordered']:>5} {r['delayed']:>7} {r['delivered']:>9} {r['pending']:>7} "

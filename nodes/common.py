@@ -142,6 +142,8 @@ class Node:
         _OPEN.add(self)
         self.lease = _lease_seconds(spec)
         self.token = None
+        self.acting = False
+        """Set by :meth:`ready` (its name checked) just before the token is declared."""
         self.counters: Counter = Counter()
         self.rejected: Counter = Counter()
         self._first_reject_logged = False
@@ -185,11 +187,18 @@ class Node:
         where a peer reached only by gossip may not be seen yet); the leader makes its own check
         (another leader of the run, whatever its name). What arrives before is only queued for
         the node's main loop, except the follower's ticks, which its handler ignores until
-        :attr:`token` is set: a node acts only once it is ready."""
+        :attr:`acting` is set: a node acts only once it is ready. ``acting`` is set before the
+        token is declared: a leader that sees the token may send its first tick before
+        ``declare_token`` has returned here, and that tick must not be ignored."""
         if self.token is None:
             if self.role != "leader":
                 self.check_name_free()
-            self.token = self.session.liveliness().declare_token(self.keys.alive(self.role, self.name))
+            self.acting = True
+            try:
+                self.token = self.session.liveliness().declare_token(self.keys.alive(self.role, self.name))
+            except BaseException:
+                self.acting = False
+                raise
         self.status("running")
 
     def check_name_free(self, wait: float | None = None) -> None:
@@ -244,7 +253,7 @@ class Node:
         """Publish the counters of every receiving link (key ``flock/<run>/links/<node>``)."""
         rows = self.links.snapshot()
         for i in range(0, len(rows), LINKS_PER_MESSAGE):
-            self._links_pub.put(encode("link_counts", self.run, node=self.name, role=self.role,
+            self._links_pub.put(encode("link_counts", self.run, node=self.name, role=self.role, pid=os.getpid(),
                                        seed=self.faults.seed, final=final, time=time.time(),
                                        links=rows[i:i + LINKS_PER_MESSAGE]))
 

@@ -105,7 +105,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     def on_tick(msg: dict, _key: str) -> None:
         """One leader tick, on the subscription's callback thread (no hop to the main thread)."""
         with busy:
-            if node.stop.is_set() or node.token is None:  # not ready (its name checked), or stopping
+            if node.stop.is_set() or not node.acting:  # not ready (its name checked), or stopping
                 return
             e, k = msg["episode"], msg["tick"]
             if st["cpu0"] is None:

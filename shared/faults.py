@@ -68,7 +68,9 @@ ROLE_PAIRS: dict[str, tuple[str, str | None]] = {
 RECEIVER_ROLES = ("leader", "follower", "planner", "evaluator")
 COUNTERS = ("offered", "dropped", "delivered", "duplicated", "reordered", "delayed")
 """What each link counts: messages offered to it (received from Zenoh), dropped, delivered to
-the node (duplicates included), duplicated, held back to be overtaken, and delivered late."""
+the node (duplicates included), and, as each message is offered: copies made of it (duplicated,
+due one unit later), held back to be overtaken (reordered) and given a delay (delayed); those
+three include what is still pending."""
 
 
 @dataclass(frozen=True)
@@ -476,6 +478,7 @@ class _Rx:
     last: dict[tuple, tuple] = field(default_factory=dict)
     seen_duplicates: int = 0
     seen_out_of_order: int = 0
+    exempt: int = 0
 
 
 class ReceivingLinks:
@@ -547,11 +550,11 @@ class ReceivingLinks:
         """What a node that drives a :meth:`manual` link took from it (call under :attr:`lock`):
         observed for the seen-duplicate and seen-out-of-order counts. ``exempt``: a message that
         bypassed the link's faults (the follower's tick 0, whose start it always knows), counted
-        as offered and delivered so that the link's counts balance."""
+        apart (``exempt``), not as offered or delivered, so that dropped / offered is the loss of
+        what went through the faults."""
         rx = self._rx(key)
         if exempt:
-            rx.link.counters["offered"] += 1
-            rx.link.counters["delivered"] += 1
+            rx.exempt += 1
         self._observe(rx, msg)
 
     def _now(self, rx: _Rx) -> float:
@@ -651,7 +654,7 @@ class ReceivingLinks:
                 row = {"key": key, "rule": rx.rule.label if rx.rule else "", "unit": rx.link.faults.unit}
                 row.update({c: int(rx.link.counters[c]) for c in COUNTERS})
                 row.update(pending=rx.link.pending, seen_duplicates=rx.seen_duplicates,
-                           seen_out_of_order=rx.seen_out_of_order)
+                           seen_out_of_order=rx.seen_out_of_order, exempt=rx.exempt)
                 rows.append(row)
             return rows
 

@@ -67,10 +67,15 @@ def field_tables() -> str:
             "|---|---|---|---|"]
     row_meaning = {"key": "the concrete key received", "rule": "the fault rule that matched it (\"\" for a clean "
                    "link)", "unit": "the unit of its delays", "offered": "messages offered to the link",
-                   "dropped": "dropped by it", "delivered": "delivered by it", "duplicated": "extra copies it "
-                   "delivered", "reordered": "delivered out of order by it", "delayed": "delivered late by it",
+                   "dropped": "dropped by it", "delivered": "delivered by it (duplicates included)",
+                   "duplicated": "extra copies it made, each due one unit after its original (still pending "
+                   "until then)", "reordered": "messages it held back 1.5 units so that the next could overtake "
+                   "them (seen_out_of_order counts those overtaken)", "delayed": "messages it gave a delay > 0 "
+                   "(delivered late, or still pending)",
                    "pending": "held back, still in flight", "seen_duplicates": "repeated (episode, tick) "
-                   "identities the receiver saw", "seen_out_of_order": "out-of-order identities the receiver saw"}
+                   "identities the receiver saw", "seen_out_of_order": "out-of-order identities the receiver saw",
+                   "exempt": "messages that bypassed its faults and are not counted in offered or delivered (a "
+                   "follower's tick 0, whose start it always knows); optional"}
     for field, spec in LINK_ROW["properties"].items():
         out.append(f"| `{field}` | {spec['type']} | {_values(spec)} | {row_meaning[field]} |")
     return "\n".join(out) + "\n"

@@ -78,12 +78,14 @@ _LINK_COUNTS = ("offered", "dropped", "delivered", "duplicated", "reordered", "d
 LINK_ROW: dict[str, Any] = {
     "type": "object", "additionalProperties": False,
     "properties": {"key": {"type": "string", "maxLength": 200}, "rule": {"type": "string", "maxLength": 200},
-                   "unit": {"type": "string", "enum": ["ticks", "ms"]}, **{c: _int() for c in _LINK_COUNTS}},
+                   "unit": {"type": "string", "enum": ["ticks", "ms"]}, **{c: _int() for c in _LINK_COUNTS},
+                   "exempt": _int()},
     "required": ["key", "rule", "unit", *_LINK_COUNTS]}
 """One link in a ``link_counts`` message: its key, the rule that faults it ("" for a clean link),
 the unit of its delays, what it injected (dropped, duplicated, reordered, delayed), what it
-delivered, what is still in flight (pending), and what the receiver observed in what was
-delivered (repeated and out-of-order (episode, tick) identities)."""
+delivered, what is still in flight (pending), what the receiver observed in what was
+delivered (repeated and out-of-order (episode, tick) identities), and (optional: absent in
+recordings made before 2026-12-14) what bypassed its faults (exempt)."""
 
 
 _WALL = "the sender's wall clock when it sent the message, Unix time [s]"
@@ -120,8 +122,11 @@ DESCRIPTIONS: dict[str, str] = {
     "clock.followers": "follower nodes the leader waits for", "gamma.episode": "the episode at whose start the "
     "table was evaluated; the run's last Γ has episode = episodes: the final table, after the last episode",
     "gamma_ave": "Γ_Ave (4.1) of the table's greedy policy", "sigma": "σ of Γ (ddof = 1)",
-    "n": "trajectories flown", "link_counts.role": "the sending node's role", "seed": "the fault configuration's "
-    "seed", "final": "the last report, sent as the node leaves", "links": "the node's receiving links (rows below)",
+    "n": "trajectories flown", "link_counts.role": "the sending node's role",
+    "link_counts.pid": "the sending process's id: a node restarted under its name counts afresh, and each "
+    "process's last report counts (optional: absent in recordings made before 2026-12-14)",
+    "seed": "the fault configuration's seed", "final": "the last report, sent as the node leaves",
+    "links": "the node's receiving links (rows below)",
     "status.role": "the sending node's role", "pid": "its process id", "state": "its state",
     "counters": "its counters by name (node-specific)",
 }
@@ -129,7 +134,7 @@ DESCRIPTIONS: dict[str, str] = {
 that schema, else ``"<field>"``. Copied into :data:`SCHEMAS` (``description``)."""
 
 
-def _schema(name: str, title: str, props: dict[str, Any]) -> dict[str, Any]:
+def _schema(name: str, title: str, props: dict[str, Any], optional: tuple[str, ...] = ()) -> dict[str, Any]:
     allp = {**COMMON, "schema": {"type": "string", "const": name}, **props}
     for field, spec in allp.items():
         text = DESCRIPTIONS.get(f"{name}.{field}", DESCRIPTIONS.get(field))
@@ -137,7 +142,7 @@ def _schema(name: str, title: str, props: dict[str, Any]) -> dict[str, Any]:
             raise AssertionError(f"no description for {name}.{field}")
         allp[field] = {**spec, "description": text}
     return {"$schema": "https://json-schema.org/draft/2020-12/schema", "$id": f"flocking/{name}/v{VERSION}",
-            "title": title, "type": "object", "properties": allp, "required": sorted(allp),
+            "title": title, "type": "object", "properties": allp, "required": sorted(set(allp) - set(optional)),
             "additionalProperties": False}
 
 
@@ -165,7 +170,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                            "what was observed (shared/faults.py)", {
         "node": NODE, "role": {"type": "string", "enum": ["leader", "follower", "planner", "evaluator"]},
         "seed": _int(), "final": {"type": "boolean"}, "time": _num(0, None),
-        "links": {"type": "array", "maxItems": LINKS_PER_MESSAGE, "items": LINK_ROW}}),
+        "links": {"type": "array", "maxItems": LINKS_PER_MESSAGE, "items": LINK_ROW}, "pid": _int()},
+        optional=("pid",)),
     "status": _schema("status", "A node's state and counters", {
         "node": NODE, "role": {"type": "string", "enum": ["leader", "follower", "planner", "evaluator", "recorder",
                                                           "router", "launcher"]},

@@ -252,3 +252,42 @@ def test_a_follower_that_left_mid_episode_owes_nothing_after_it_left(tmp_path):
     rec.feed_liveliness(K.alive("follower", "f1"), "delete", now + 1)
     rec.stop()
     assert analyze(path2)["gaps"][K.ack("f1")]["missing_ticks"] == 20
+
+
+def test_a_restarted_nodes_link_counts_are_summed_over_its_processes():
+    """A node restarted under its name counts afresh in its new process: the row sums the last
+    report of each process (a killed one's periodic report, its final one's report for the other),
+    says how many processes there were and how many left no final report; a report without a pid
+    (older recordings) is one process."""
+    from pathlib import Path
+
+    from evaluation.analyze import _format_links, link_table
+    from evaluation.recording import Recording, TopicData
+
+    key = "flock/r1/leader/state"
+
+    def row(offered, dropped, exempt=None):
+        r = {"key": key, "rule": "leader->follower", "unit": "ticks", "offered": offered, "dropped": dropped,
+             "delivered": offered - dropped, "duplicated": 0, "reordered": 0, "delayed": 0, "pending": 0,
+             "seen_duplicates": 0, "seen_out_of_order": 0}
+        return r if exempt is None else {**r, "exempt": exempt}
+
+    def msg(pid, final, r):
+        m = {"schema": "link_counts", "v": 1, "run": "r1", "node": "follower-0", "role": "follower", "seed": 0,
+             "final": final, "time": 1.0, "links": [r]}
+        return m if pid is None else {**m, "pid": pid}
+
+    msgs = [msg(11, False, row(10, 3, 1)), msg(11, False, row(40, 12, 2)),  # killed: its last periodic report
+            msg(12, False, row(5, 1, 0)), msg(12, True, row(30, 9, 1)), msg(12, False, row(31, 9, 1))]
+    links = TopicData("flock/r1/links/follower-0", "link_counts", "follower-0",
+                      messages=[(i, m) for i, m in enumerate(msgs)])
+    rec = Recording(Path("x.mcap"), {links.topic: links}, truncated=False)
+    (r,) = link_table(rec)
+    assert (r["offered"], r["dropped"], r["delivered"], r["exempt"]) == (70, 21, 49, 3)
+    assert r["processes"] == 2 and r["unfinished"] == 1 and not r["final"] and r["balanced"]
+    assert r["loss_rate"] == 21 / 70
+    text = "\n".join(_format_links([r], ["r1"]))
+    assert "(restarted: 2 processes summed, 1 without a final report)" in text and "(+3 exempt)" in text
+    old = TopicData(links.topic, "link_counts", "follower-0", messages=[(0, msg(None, True, row(8, 2)))])
+    (r,) = link_table(Recording(Path("x.mcap"), {old.topic: old}, truncated=False))
+    assert r["processes"] == 1 and r["final"] and r["exempt"] == 0 and r["offered"] == 8

@@ -344,9 +344,12 @@ def test_recorded_link_counts_balance_and_match_the_settings(lossy_runs):
     for r in links:
         if not r["rule"]:
             assert r["offered"] == r["delivered"] and r["dropped"] == r["duplicated"] == 0, r
-    # every broadcast is counted, tick 0 too (which the follower takes exactly, past the link's faults)
+    # every broadcast is counted: tick 0, which the follower takes exactly, past the link's faults, as
+    # exempt (not offered: dropped / offered is the loss of what the faults drew for), the rest as offered
     fl = by[("follower-0", "leader/state")]
-    assert fl["offered"] == fl["recorded"] == fl["delivered"] == EPISODES * (STEPS + 1)
+    assert fl["offered"] == fl["delivered"] == EPISODES * STEPS and fl["exempt"] == EPISODES
+    assert fl["offered"] + fl["exempt"] == fl["recorded"]
+    assert all(r["processes"] == 1 and r["unfinished"] == 0 for r in links)  # nothing was restarted
     text = format_report(rec)
     assert "follower->leader" in text and "follower->planner" in text and "UNBALANCED" not in text
     res = subprocess.run([sys.executable, "-m", "swarm_cli.main", "analyze", s["recording"], "--json"],
@@ -428,8 +431,9 @@ def test_the_followers_broadcast_link_runs_across_episodes_and_sees_what_it_take
     rec = analyze(s["recording"])
     by = {(r["node"], r["key"].split("/", 2)[2]): r for r in rec["links"]}
     late, dup = by[("follower-0", "leader/state")], by[("follower-1", "leader/state")]
-    for r in (late, dup):
-        assert r["offered"] == r["recorded"] == EPISODES * (STEPS + 1) and _balanced(r) and r["balanced"], r
+    for r in (late, dup):  # tick 0 bypasses the faults (exempt); the other ticks are offered to them
+        assert r["offered"] + r["exempt"] == r["recorded"] == EPISODES * (STEPS + 1) and r["exempt"] == EPISODES, r
+        assert _balanced(r) and r["balanced"], r
     assert late["pending"] <= 3 and late["delivered"] == late["offered"] - late["pending"], late
     assert dup["duplicated"] > 0 and dup["reordered"] > 0 and dup["pending"] <= 3, dup
     assert dup["seen_duplicates"] > 0 and dup["seen_out_of_order"] > 0, dup

@@ -6,6 +6,8 @@ import argparse
 import threading
 import time
 
+import pytest
+
 from nodes.common import Node
 from shared.messages import pack
 
@@ -255,3 +257,51 @@ def test_a_repeated_clock_message_is_acted_on_once_until_a_leader_has_left():
         n.close()
         if lead is not None:
             lead.close()
+
+
+def test_a_node_acts_from_the_moment_its_token_can_be_seen():
+    """A leader that sees a follower's token may send tick 0 before ``declare_token`` has returned in
+    the follower: ``acting`` (what the follower's tick handler asks) is set before the token is
+    declared, so that tick is not ignored (it was: under load a follower skipped whole episodes);
+    and a declaration that fails leaves the node not acting."""
+    args = argparse.Namespace(run=RUN, node="f-act", zenoh_mode=None, zenoh_listen="tcp/127.0.0.1:0",
+                              zenoh_connect=None, zenoh_config=None, faults=None, wire=None)
+    node = Node(args, "evaluator")
+    real = node.session
+
+    class Liveliness:
+        def __init__(self, fail: bool):
+            self.fail = fail
+
+        def declare_token(self, key):
+            seen.append(node.acting)  # what a tick arriving on another thread right now would see
+            if self.fail:
+                raise RuntimeError("refused")
+            return real.liveliness().declare_token(key)
+
+        def get(self, *a, **kw):
+            return real.liveliness().get(*a, **kw)
+
+    class Session:
+        def __init__(self, fail: bool):
+            self.fail = fail
+
+        def liveliness(self):
+            return Liveliness(self.fail)
+
+        def __getattr__(self, name):
+            return getattr(real, name)
+
+    seen: list[bool] = []
+    try:
+        assert not node.acting
+        node.session = Session(fail=True)
+        with pytest.raises(RuntimeError, match="refused"):
+            node.ready()
+        assert seen == [True] and not node.acting and node.token is None
+        node.session = Session(fail=False)
+        node.ready()
+        assert seen == [True, True] and node.acting and node.token is not None
+    finally:
+        node.session = real
+        node.close({})
