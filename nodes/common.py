@@ -119,12 +119,33 @@ def stop_signals() -> tuple[int, ...]:
     return (signal.SIGTERM, signal.SIGINT, *hup)
 
 
+STOPPED_BY: list[int] = []
+"""The stop signals this process has received, in order (set by :func:`on_stop_signals`' handler)."""
+_STOP_EVENTS: list[threading.Event] = []
+
+
+def _on_stop_signal(signum, _frame) -> None:
+    STOPPED_BY.append(signum)
+    for ev in _STOP_EVENTS:
+        ev.set()
+
+
 def on_stop_signals(stop: threading.Event) -> None:
-    """Set ``stop`` on each of :func:`stop_signals` (from the main thread only: elsewhere signal
-    handlers cannot be installed, and none is)."""
+    """Set ``stop`` on each of :func:`stop_signals`, and at once if one came already (from the main
+    thread only: elsewhere signal handlers cannot be installed, and none is). Every signal is
+    recorded in :data:`STOPPED_BY`, for :func:`stop_status`."""
+    _STOP_EVENTS.append(stop)
+    if STOPPED_BY:
+        stop.set()
     for sig in stop_signals():
         with contextlib.suppress(ValueError):
-            signal.signal(sig, lambda *_: stop.set())
+            signal.signal(sig, _on_stop_signal)
+
+
+def stop_status() -> int | None:
+    """The exit status of a node that a stop signal reached: 128 + the first signal's number (130
+    for Ctrl-C, 143 for SIGTERM, 129 for SIGHUP), whatever the node was doing; None if none came."""
+    return 128 + STOPPED_BY[0] if STOPPED_BY else None
 
 
 class Node:
@@ -227,7 +248,7 @@ class Node:
             if self.stop.wait(0.2):
                 print(f"[{self.name}] stopped while waiting for {what} to go", file=sys.stderr)
                 self.abandon()
-                raise SystemExit(130)
+                raise SystemExit(stop_status() or 130)
 
     # --- publishing -------------------------------------------------------------------
     def publisher(self, key: str):

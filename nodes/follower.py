@@ -20,7 +20,7 @@ from swarm.lockstep import LEARNS, FollowerBatch
 from swarm.params import model_by_name
 from swarm.trainer import LearnerConfig, Trainer
 
-from .common import Node, add_attach_timeout, add_common, add_model_args, check_attach_timeout
+from .common import Node, add_attach_timeout, add_common, add_model_args, check_attach_timeout, stop_status
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -42,7 +42,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def attach_table(name: str, run: str, timeout: float, writer: bool = True, node: Node | None = None):
     """Attach to the shared table ``name``, waiting up to ``timeout`` s for it to appear and for
     its creator to finish its header. A node stopped meanwhile (Ctrl-C, SIGTERM) closes and exits
-    at once, with status 130."""
+    at once, with 128 + the signal's number (:func:`nodes.common.stop_status`)."""
     from shared.qtable import SharedQTable, TableNotReady
 
     t0 = time.time()
@@ -59,7 +59,7 @@ def attach_table(name: str, run: str, timeout: float, writer: bool = True, node:
             if node is not None and node.stop.is_set():
                 print(f"[{node.name}] stopped while waiting for the shared Q-table {name!r}", file=sys.stderr)
                 node.close()
-                raise SystemExit(130) from None
+                raise SystemExit(stop_status() or 130) from None
             if time.time() > t_end:
                 what = "did not appear" if isinstance(exc, FileNotFoundError) else f"was not completed ({exc})"
                 raise SystemExit(f"shared Q-table {name!r} {what} within {timeout:g} s") from None
@@ -190,10 +190,11 @@ def run_from_args(args: argparse.Namespace) -> int:
     updates, ticks = st["updates"], st["ticks"]
     table.close()
     cpu = time.process_time() - st["cpu0"] if st["cpu0"] is not None else 0.0
+    exempt = next((r["exempt"] for r in node.links.snapshot() if r["key"] == node.keys.leader_state), 0)
     node.close({"node": node.name, "role": "follower", "ticks": ticks, "updates": updates, "cpu_seconds": cpu,
                 "rejected": sum(node.rejected.values()),
                 "mean_staleness": node.counters["staleness_sum"] / max(1, ticks),
-                "link": {**link.counters, "pending": link.pending}})
+                "link": {**link.counters, "pending": link.pending, "exempt": exempt}})
     if mismatch is not None:
         raise SystemExit(f"[{node.name}] stopped: {mismatch}")
     if node.error is not None:

@@ -65,7 +65,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "Give the run's other options unchanged.")
     p.add_argument("--checkpoint", default=None,
                    help="Save the table to this .npz file (atomically) every --checkpoint-every episodes, after the "
-                        "last one and when the leader is stopped; --resume restores from it if the table is gone.")
+                        "last one and when the leader is stopped after flying some; --resume restores from it if the "
+                        "table is gone. An existing file is replaced only with --resume (the run it continues) or "
+                        "--overwrite-checkpoint.")
+    p.add_argument("--overwrite-checkpoint", action="store_true",
+                   help="Let a new run (no --resume) replace an existing --checkpoint file.")
     p.add_argument("--checkpoint-every", type=int, default=10,
                    help="Episodes between two checkpoints (with --checkpoint; default 10).")
     p.add_argument("--plan-barrier", action="store_true",
@@ -127,6 +131,11 @@ def check_args(args: argparse.Namespace) -> None:
             bad(f"--checkpoint: {str(ck)!r} is a directory")
         if not os.access(ck.parent, os.W_OK | os.X_OK):
             bad(f"--checkpoint: cannot write into {str(ck.parent)!r}")
+        if ck.exists() and not args.resume and not args.overwrite_checkpoint:
+            from shared.checkpoint import checkpoint_label
+
+            bad(f"--checkpoint: {str(ck)!r} exists ({checkpoint_label(ck)}); a new run would replace it: give "
+                "--resume to continue the run it holds, another file, or --overwrite-checkpoint to replace it")
     try:
         load_faults(getattr(args, "faults", None), args.run)  # a bad one ends the process here, clearly
     except ValueError as exc:
@@ -522,7 +531,11 @@ def run_from_args(args: argparse.Namespace) -> int:
     node.put(node.keys.clock, "clock", episode=int(node.counters["episodes"]), tick=0, phase="done",
              episodes=args.episodes, steps=args.steps, followers=len(followers))
     if stopped and node.counters["episodes"] < args.episodes:
-        checkpoint()  # a later --resume continues from here
+        if node.counters["episodes"] > first or how not in ("created", "attached"):
+            checkpoint()  # a later --resume continues from here
+        elif args.checkpoint:  # a new table with nothing flown: nothing to keep, and no file is replaced
+            print(f"[leader] stopped before its first episode: no checkpoint written ({args.checkpoint} is left as "
+                  "it was)", file=sys.stderr)
     time.sleep(0.2)
     if table is not None:
         table.close()

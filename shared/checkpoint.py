@@ -20,7 +20,7 @@ import numpy as np
 
 from .qtable import LAYOUT_VERSION
 
-__all__ = ["Checkpoint", "load_checkpoint", "write_checkpoint"]
+__all__ = ["Checkpoint", "checkpoint_label", "load_checkpoint", "write_checkpoint"]
 
 
 @dataclass(frozen=True)
@@ -96,6 +96,19 @@ def npz_problem(path: str | os.PathLike) -> str | None:
     if head.startswith(b"\x89MCAP"):
         return "it is an MCAP recording (`swarm analyze` reads those), not an .npz archive"
     return "it is not an .npz archive (a zip file)"
+
+
+def checkpoint_label(path: str | os.PathLike) -> str:
+    """What the file at ``path`` holds, in a few words, read without loading its table: "run R,
+    episode E" for a checkpoint, else why it is none (for a message about replacing it)."""
+    try:
+        why = npz_problem(path)
+        if why is not None:
+            return f"not a checkpoint: {why}"
+        with np.load(path, allow_pickle=False) as z:
+            return f"run {str(z['run_id'][()])!r}, episode {int(z['episode'][()])}"
+    except (OSError, zipfile.BadZipFile, EOFError, ValueError, KeyError, TypeError, IndexError) as exc:
+        return f"not a readable checkpoint: {type(exc).__name__}"
 
 
 def load_checkpoint(path: str | os.PathLike) -> Checkpoint:

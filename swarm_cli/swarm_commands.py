@@ -32,14 +32,22 @@ def node(ctx, role, node_args):
     if role not in ROLES:
         raise click.BadParameter(f"{role!r} is not a role; roles: {', '.join(ROLES)}", param_hint="ROLE")
 
+    import threading
+
     import zenoh
 
+    from nodes.common import on_stop_signals
+
+    # from here on a stop signal is recorded, never the default action (which would leave a half-made
+    # table behind, or a KeyboardInterrupt traceback): the node sees it once it looks, and ends with
+    # 128 + its number whatever it was doing
+    on_stop_signals(threading.Event())
     mod = importlib.import_module(f"nodes.{role}")
     parser = argparse.ArgumentParser(prog=f"swarm node {role}", description=(mod.__doc__ or "").strip(),
                                      formatter_class=_NodeHelp)
     mod.add_arguments(parser)
     args = parser.parse_args(list(node_args))
-    from nodes.common import abandon_open_nodes
+    from nodes.common import abandon_open_nodes, stop_status
     from shared.session import zenoh_error_text
 
     try:
@@ -56,7 +64,7 @@ def node(ctx, role, node_args):
     except BaseException:
         abandon_open_nodes()  # whatever stopped the node, the process must be able to exit
         raise
-    sys.exit(code)
+    sys.exit(stop_status() or code)  # stopped by a signal: 130 (SIGINT), 143 (SIGTERM), 129 (SIGHUP)
 
 
 class _NodeHelp(argparse.RawDescriptionHelpFormatter):
@@ -216,7 +224,7 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
     for e in summary.get("errors", []):  # what it learned, or its summary, could not all be kept
         click.echo(f"swarm up: {e}", err=True)
     if summary.get("interrupted"):
-        sys.exit(130)
+        sys.exit(128 + (summary.get("signal") or 2))  # 130 for Ctrl-C, 143 for SIGTERM, 129 for SIGHUP
     if summary.get("failed"):
         click.echo(f"swarm up: the run failed: {summary['failed']}", err=True)
         sys.exit(1)

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from nodes import STOP_STATUSES
 from shared import strict_json
 
 
@@ -136,13 +137,16 @@ def restart_due(procs: list[Proc], ended: bool, limit: int) -> tuple[bool | None
     (a clean exit, the run's 'done' already sent, or no restarts left). ``others``: the nodes that
     exited with an error and have restarts left; ``exhausted``: those that have none left. Both
     are empty once the run has ended (``ended``: the leader's 'done' went out, after which nodes
-    exit on purpose) or while the leader is down (it is restarted first)."""
+    exit on purpose) or while the leader is down (it is restarted first). A node that a stop signal
+    ended (:data:`nodes.STOP_STATUSES`) was stopped, not crashed, and is never restarted."""
     leader = next(p for p in procs if p.role == "leader")
     if leader.popen.poll() is not None:
-        return (leader.popen.returncode != 0 and not ended and leader.restarts < limit), [], []
+        code = leader.popen.returncode
+        return (code != 0 and code not in STOP_STATUSES and not ended and leader.restarts < limit), [], []
     if ended:
         return None, [], []
-    crashed = [p for p in procs if p is not leader and p.popen.poll() not in (None, 0)]
+    crashed = [p for p in procs if p is not leader and p.popen.poll() not in (None, 0)
+               and p.popen.returncode not in STOP_STATUSES]
     return None, [p for p in crashed if p.restarts < limit], [p for p in crashed if p.restarts >= limit]
 
 
@@ -165,6 +169,8 @@ class _Signals:
         self.critical = 0
         self.held = False
         self.raised = False
+        self.signum: int | None = None
+        """The first stop signal (``swarm up`` exits with 128 + its number)."""
         self.old: dict = {}
 
     def install(self) -> None:
@@ -177,6 +183,7 @@ class _Signals:
             signal.signal(sig, h)
 
     def _handler(self, signum, frame) -> None:  # noqa: ARG002
+        self.signum = self.signum or signum
         if self.raised:
             return  # the swarm is being stopped already
         if self.critical:
@@ -346,6 +353,13 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
         signals.restore()
         summary["seconds"] = time.perf_counter() - t0
         summary["interrupted"] = stopped_by_user
+        if stopped_by_user:
+            summary["signal"] = signals.signum
+        code = watched.get("leader_stopped")
+        if code is not None and not stopped_by_user:  # the run was cut short from outside: not a success
+            done = (summary["node_summaries"].get("leader") or {}).get("episodes", "?")
+            watched["failed"] = (f"the leader was stopped by a signal (exit code {code}) after {done} of "
+                                 f"{cfg.episodes} episodes")
         if watched["failed"]:
             summary["failed"] = watched["failed"]
     if cfg.recorder:
@@ -496,7 +510,9 @@ def _watch(procs: list[Proc], cfg: UpConfig, say, env: dict[str, str], watched: 
         lead_due, _, _ = restart_due(procs, ended, cfg.restart)
         if lead_due is False:
             code = leader.popen.returncode
-            if code != 0 and not ended:
+            if code in STOP_STATUSES:  # stopped from outside (its own signal, not this launcher's)
+                watched["leader_stopped"] = code
+            elif code != 0 and not ended:
                 watched["failed"] = f"the leader exited with code {code} before the end of the run" + (
                     f" ({leader.restarts} restarts)" if leader.restarts else
                     " (swarm up --restart N restarts it)")
@@ -526,6 +542,11 @@ def _watch(procs: list[Proc], cfg: UpConfig, say, env: dict[str, str], watched: 
             if p.name not in warned:
                 warned.add(p.name)
                 say(f"  warning: {p.name} exited early (code {p.popen.returncode}); see {p.log}")
+        for p in procs:
+            if p.popen.poll() in STOP_STATUSES and p.name not in warned:
+                warned.add(p.name)
+                say(f"  warning: {p.name} was stopped by a signal (exit code {p.popen.returncode}) and left the run; "
+                    "it is not restarted")
     # after the leader: the evaluator's last evaluation and the recorder's footer; the other
     # nodes end on the clock's 'done' (or, when faults may have lost it, once the leader is
     # gone), and are given a little while to do so before they are stopped

@@ -289,7 +289,9 @@ def test_a_node_waiting_for_its_table_stops_on_sigterm_and_sighup(tmp_path, sig)
     p.send_signal(getattr(signal, sig))
     _, err = p.communicate(timeout=30)
     assert time.monotonic() - t0 < 10, "the node waited on for its table"
-    assert p.returncode == 130 and "stopped while waiting for the shared Q-table" in err, err[-2000:]
+    # 128 + the signal's number: 143 for SIGTERM, 129 for SIGHUP
+    assert p.returncode == 128 + getattr(signal, sig), err[-2000:]
+    assert "stopped while waiting for the shared Q-table" in err, err[-2000:]
     assert "waiting for the shared Q-table" in err.split("stopped while")[0]  # the wait was not silent
 
 
@@ -320,7 +322,7 @@ def test_a_node_started_under_nohup_keeps_on_through_sighup():
         if p.poll() is None:
             p.kill()
             p.communicate()
-    assert p.returncode == 130 and "stopped while waiting for the shared Q-table" in err, err[-2000:]
+    assert p.returncode == 143 and "stopped while waiting for the shared Q-table" in err, err[-2000:]  # SIGTERM
 
 
 def test_node_help_gives_the_defaults():

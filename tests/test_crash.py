@@ -169,6 +169,73 @@ def test_a_checkpoint_that_cannot_be_written_leaves_the_run_going_and_the_leader
 
 
 # --- the recorder never overwrites ----------------------------------------------------------
+def _leader_proc(run: str, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "swarm_cli.main", "node", "leader", "--run", run, "--node",
+                             "leader", "--table", f"flocking-{run}", "--create-table", "--steps", "5", *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_a_new_run_never_replaces_a_checkpoint_it_did_not_write(tmp_path):
+    """A leader started without --resume on an existing --checkpoint is refused before anything
+    starts (its first checkpoint would replace it); with --overwrite-checkpoint and stopped before
+    its first episode, it leaves the file as it was: nothing was learned. It used to write its
+    empty table over the file, another run's included."""
+    from shared.checkpoint import write_checkpoint
+    from swarm.grid import Q_SHAPE
+
+    run = f"ckk{os.getpid()}"
+    ck = tmp_path / "good.npz"
+    write_checkpoint(ck, np.full(Q_SHAPE, -1.5, np.float32), "someoneelse", 250)
+    before = ck.read_bytes()
+    r = subprocess.run([sys.executable, "-m", "swarm_cli.main", "node", "leader", "--run", run, "--table",
+                        f"flocking-{run}", "--create-table", "--checkpoint", str(ck)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "exists (run 'someoneelse', episode 250)" in r.stderr, r.stderr[-2000:]
+    assert "--overwrite-checkpoint" in r.stderr and not (SHM_DIR / f"flocking-{run}").exists()
+    p = _leader_proc(run, "--checkpoint", str(ck), "--overwrite-checkpoint", "--episodes", "5",
+                     "--wait-followers", "1", "--startup-timeout", "600")
+    try:
+        wait_for(lambda: (SHM_DIR / f"flocking-{run}").exists(), 60, "the leader's table")
+        time.sleep(1.0)  # in its startup wait, for a follower that never comes
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+        _unlink(f"flocking-{run}")
+    assert p.returncode == 130, err[-2000:]
+    assert "stopped before its first episode: no checkpoint written" in err
+    assert ck.read_bytes() == before and json.loads(out.strip().splitlines()[-1])["checkpoints"] == 0
+    assert not (SHM_DIR / f"flocking-{run}").exists()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_while_the_leader_makes_its_table_leaves_no_half_made_segment(sig):
+    """The stop signals are caught from the moment `swarm node` has parsed its role: one that comes
+    while the leader creates its table (sent as soon as the segment appears) lets the creation end
+    and the leader stop cleanly, with 128 + the signal's number, and nothing is left in /dev/shm.
+    A SIGTERM used to kill it there and leave an 80-MB segment without a header, which blocked a
+    restart for a minute."""
+    run = f"tw{os.getpid()}{int(sig)}"
+    seg = SHM_DIR / f"flocking-{run}"
+    p = _leader_proc(run, "--episodes", "5", "--wait-followers", "1")
+    try:
+        t_end = time.time() + 60
+        while not seg.exists() and p.poll() is None and time.time() < t_end:
+            time.sleep(0.0005)
+        assert seg.exists(), p.communicate()[1][-2000:]
+        p.send_signal(sig)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+        _unlink(f"flocking-{run}")
+    assert p.returncode == 128 + sig and "Traceback" not in err, err[-2000:]
+    assert not seg.exists()
+
+
 def test_a_restarted_recorder_writes_a_new_file_and_never_touches_the_old_one(tmp_path):
     from nodes.recorder import Recorder
 

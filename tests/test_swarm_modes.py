@@ -100,8 +100,9 @@ def test_a_swarm_with_half_its_leader_broadcasts_lost_and_5_ticks_late_completes
         f = s["node_summaries"][name]
         assert f["ticks"] == 3 * 31
         link = f["link"]
-        # every broadcast is counted; all but the first tick of an episode (taken exactly) go through the faults
-        assert link["offered"] == 3 * 31 and 0.3 < link["dropped"] / (link["offered"] - 3) < 0.7
+        # every broadcast is counted: the first tick of an episode (taken exactly) as exempt, the rest as
+        # offered to the faults
+        assert link["offered"] == 3 * 30 and link["exempt"] == 3 and 0.3 < link["dropped"] / link["offered"] < 0.7
         assert link["pending"] <= 5  # only what the last 5 ticks sent: the link's time runs across episodes
         assert f["mean_staleness"] > 5  # at least the latency, plus the gaps of lost broadcasts
     assert not Path(f"/dev/shm/flocking-{run}").exists()

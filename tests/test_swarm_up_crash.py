@@ -140,6 +140,10 @@ def test_restart_policy_restarts_crashes_during_the_run_and_nothing_after_done()
     assert restart_due(crashed_leader, ended=True, limit=1) == (False, [], [])  # the run had ended
     assert restart_due(crashed_leader, ended=False, limit=0) == (False, [], [])
     assert restart_due(_procs(leader=0), ended=False, limit=3) == (False, [], [])  # a clean end of the run
+    # a node a stop signal ended (130, 143, 129) was stopped, not crashed: never restarted
+    stopped = _procs(leader=None, **{"follower-0": 143, "follower-1": 130, "planner": 129, "recorder": 1})
+    assert names(restart_due(stopped, ended=False, limit=5)[1]) == ["recorder"]
+    assert restart_due(_procs(leader=143), ended=False, limit=5) == (False, [], [])
 
 
 def test_swarm_up_gives_its_nodes_time_for_a_restarted_leader():
@@ -174,6 +178,30 @@ def test_swarm_up_fails_fast_when_its_leader_dies_with_no_restart_left(tmp_path)
     assert not list_segments(f"flocking-{run}") and not procs_of(run)
 
 
+def test_a_leader_stopped_from_outside_fails_the_run_and_a_stopped_follower_is_not_restarted(tmp_path):
+    """SIGTERM to a follower, then to the leader, of a `swarm up --restart 2`: both were stopped,
+    not crashed, so neither is restarted; the leader, stopped, exits 143 and ends the run, which
+    swarm up reports as failed (the episodes it flew of those asked for), with exit status 1. It
+    used to exit 0 as if the run had been flown to its end."""
+    run = f"sso{os.getpid()}"
+    up, lines = _up(run, tmp_path, "--episodes", "200", "--clock", "realtime", "--speed", "40", "--restart", "2")
+    _wait(lambda: max(_gammas_seen(lines), default=-1) >= 2, 120, "a Γ of episode 2 or later")
+    os.kill(pid_of(run, "follower-1"), signal.SIGTERM)
+    _wait(lambda: any("follower-1 was stopped by a signal (exit code 143)" in ln for ln in lines), 60,
+          "the warning that follower-1 left")
+    os.kill(pid_of(run, "leader"), signal.SIGTERM)
+    out = _finish(up, 90)
+    assert up.returncode == 1, "".join(lines)[-3000:]
+    s = json.loads(out.strip().splitlines()[-1])
+    assert s["exit_codes"]["leader"] == 143 and s["exit_codes"]["follower-1"] == 143
+    assert s["restarts"]["leader"] == 0 and s["restarts"]["follower-1"] == 0 and not s["interrupted"]
+    n = s["leader"]["episodes"]
+    assert 2 <= n < 200
+    assert s["failed"] == f"the leader was stopped by a signal (exit code 143) after {n} of 200 episodes"
+    assert any("the run failed" in ln for ln in lines)
+    assert not list_segments(f"flocking-{run}") and not procs_of(run)
+
+
 def test_an_evaluator_restarted_after_the_runs_end_is_not_waited_for(tmp_path):
     """The evaluator killed near the end with --restart 1: its successor comes up after the run's
     'done' (or just before it); either way swarm up ends in seconds, not after its two-minute wait,
@@ -199,7 +227,8 @@ def test_an_evaluator_restarted_after_the_runs_end_is_not_waited_for(tmp_path):
 
 def test_swarm_up_stops_cleanly_on_repeated_signals(tmp_path):
     """Two SIGTERMs 50 ms apart, then a SIGINT: the cleanup after the first runs to its end
-    (every node stopped, the segment removed, the summary written) and swarm up exits 130."""
+    (every node stopped, the segment removed, the summary written) and swarm up exits 143, the status
+    of the first signal (SIGTERM)."""
     run = f"ssg{os.getpid()}"
     up, lines = _up(run, tmp_path, "--episodes", "500")
     _wait(lambda: any("Γ_Ave" in ln for ln in lines), 120, "the first Γ")
@@ -207,7 +236,7 @@ def test_swarm_up_stops_cleanly_on_repeated_signals(tmp_path):
         up.send_signal(sig)
         time.sleep(0.05)
     _finish(up, 60)
-    assert up.returncode == 130, "".join(lines)[-3000:]
+    assert up.returncode == 143, "".join(lines)[-3000:]
     s = json.loads((tmp_path / run / "summary.json").read_text())
     assert s["interrupted"] is True and (tmp_path / run / "final_q.npz").is_file()
     assert not list_segments(f"flocking-{run}") and not procs_of(run)
