@@ -132,13 +132,19 @@ def clean_stale(prefix: str = NAME_PREFIX, all: bool = False,
                 segments: list[dict[str, Any]] | None = None) -> list[str]:
     """Remove the stale segments (module docstring; every matching one with ``all=True``).
 
-    ``segments`` is a :func:`list_segments` listing to decide from (it is taken now if None).
-    Returns the names removed.
+    ``segments`` is a :func:`list_segments` listing to decide from (it is taken now if None); each
+    segment it finds stale is listed again just before it is unlinked (header and mappings), so
+    that one adopted or mapped since (a leader resumed meanwhile) is kept: what is left is a window
+    of that one look (milliseconds), not of the whole listing. Returns the names removed.
     """
     removed = []
     for seg in list_segments(prefix) if segments is None else segments:
         if not verdict(seg, all)[0]:
             continue
+        if not all:  # looked at again just before it goes: adopted or mapped since the listing, it is kept
+            now = [x for x in list_segments(seg["name"]) if x["name"] == seg["name"]]
+            if not now or not verdict(now[0])[0]:
+                continue
         try:
             _shm_unlink(seg["name"])
         except FileNotFoundError:

@@ -236,8 +236,11 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
 @click.option("--all", "remove_all", is_flag=True,
               help="Remove every flocking segment, whatever its state: those that processes map (live swarms) "
                    "and entries that are not regular files included.")
+@click.option("--run", "run_id", default=None,
+              help="Only the segments of this run: its table flocking-RUN, and any whose header names the run "
+                   "(a leader's --table of another name). Others, someone else's included, are not touched.")
 @click.option("--json", "as_json", is_flag=True, help=JSON_HELP)
-def clean(remove_all, as_json):
+def clean(remove_all, run_id, as_json):
     """Remove stale shared-memory Q-tables (/dev/shm/flocking-*): those no process maps whose
     creator has died, and files with no readable header (a creator killed while making one, or
     a foreign file of that name) that no process maps and nothing has touched for a minute. A
@@ -247,6 +250,8 @@ def clean(remove_all, as_json):
     from shared.segments import clean_stale, list_segments, verdict
 
     before = list_segments()
+    if run_id is not None:
+        before = [seg for seg in before if seg["name"] == f"flocking-{run_id}" or seg["run_id"] == run_id]
     removed = clean_stale(all=remove_all, segments=before)
     rows = []
     for seg in before:
@@ -256,7 +261,7 @@ def clean(remove_all, as_json):
         say_text(as_json, f"{mark:8s} {seg['name']}  {run}: {why}")
         rows.append({"name": seg["name"], "removed": seg["name"] in removed, "why": why})
     if not before:
-        say_text(as_json, "no flocking segments")
+        say_text(as_json, "no flocking segments" + (f" of run {run_id}" if run_id is not None else ""))
     if as_json:
         emit_json({"removed": removed, "kept": [s["name"] for s in before if s["name"] not in removed],
                    "segments": rows})

@@ -408,6 +408,24 @@ def test_segment_survives_creator_crash_and_clean_stale_removes_it():
         _remove(dead, live)
 
 
+def test_clean_keeps_a_segment_mapped_between_its_listing_and_its_removal():
+    """`swarm clean` lists, then removes: a stale table adopted or mapped in between (a leader
+    resumed meanwhile) is looked at again just before it goes, and kept (it used to be removed
+    from the stale listing, under the new owner's feet)."""
+    dead = _name() + "-race"
+    try:
+        p = _child(CREATE_AND_CRASH, dead, check=False)
+        assert p.returncode == 3, p.stderr
+        _wait_gone(_tracker_pid(p.stdout))
+        before = list_segments(prefix=dead)
+        assert [s["name"] for s in before] == [dead] and not before[0]["creator_alive"]
+        with SharedQTable.attach(dead, run_id="crashed", shape=SMALL, writer=False):  # mapped after the listing
+            assert clean_stale(prefix=dead, segments=before) == [] and _exists(dead)
+        assert clean_stale(prefix=dead, segments=before) == [dead] and not _exists(dead)  # unmapped again: stale
+    finally:
+        _remove(dead)
+
+
 # --------------------------------------------------------------------------- lock-free writers
 
 HAMMER = """
@@ -621,3 +639,27 @@ def test_a_table_that_does_not_fit_in_dev_shm_is_refused_at_creation(monkeypatch
         assert not _exists(name)
     finally:
         _remove(name)
+
+
+def test_swarm_clean_run_touches_only_that_runs_segments():
+    """`swarm clean --run R` removes R's stale table and leaves another run's, stale too, alone (on a
+    shared machine `--all` or a plain clean would take everyone's)."""
+    import json
+
+    ids = [f"cl{os.getpid()}a", f"cl{os.getpid()}b"]
+    names = [f"flocking-{r}" for r in ids]
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    try:
+        for name, run in zip(names, ids, strict=True):
+            SharedQTable.create(name, run, shape=SMALL).close()
+            with open(SHM_DIR / name, "r+b") as f:  # a dead creator (byte 120): stale once nobody maps it
+                f.seek(120)
+                f.write(struct.pack("<Q", int(gone.stdout)))
+        r = subprocess.run([sys.executable, "-m", "swarm_cli.main", "clean", "--run", ids[0], "--json"],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        out = json.loads(r.stdout)
+        assert out["removed"] == [names[0]] and [s["name"] for s in out["segments"]] == [names[0]]
+        assert not _exists(names[0]) and _exists(names[1])
+    finally:
+        _remove(*names)
