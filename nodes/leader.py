@@ -149,7 +149,7 @@ def open_table(name: str, run: str, *, create: bool, resume: bool, checkpoint: s
     the launcher's, episode 0), ``resumed`` (``--resume``: the live creator keeps ownership),
     ``adopted`` (``--resume`` after the creator died: this leader becomes the owner) or
     ``restored`` (``--resume``, the segment was gone: re-created from the checkpoint). Raises
-    SystemExit with a clear message when there is nothing to resume from.
+    ValueError with a clear message when there is nothing to resume from.
     """
     from shared.checkpoint import load_checkpoint
     from shared.qtable import SharedQTable
@@ -170,17 +170,17 @@ def open_table(name: str, run: str, *, create: bool, resume: bool, checkpoint: s
         try:
             ck = load_checkpoint(checkpoint)
         except (ValueError, OSError) as exc:
-            raise SystemExit(f"--resume: cannot restore from {checkpoint}: {exc}") from None
+            raise ValueError(f"--resume: cannot restore from {checkpoint}: {exc}") from None
         if ck.run_id != run:
-            raise SystemExit(f"--resume: checkpoint {checkpoint} is from run {ck.run_id!r}, not {run!r}")
+            raise ValueError(f"--resume: checkpoint {checkpoint} is from run {ck.run_id!r}, not {run!r}")
         if ck.shape != Q_SHAPE:
-            raise SystemExit(f"--resume: checkpoint {checkpoint} holds a table of shape {ck.shape}, not {Q_SHAPE}")
+            raise ValueError(f"--resume: checkpoint {checkpoint} holds a table of shape {ck.shape}, not {Q_SHAPE}")
         table = SharedQTable.create(name, run_id=run, init=ck.q)
         table.episode = ck.episode
         return table, ck.episode, "restored"
     if create:
         return SharedQTable.create(name, run_id=run), 0, "created"
-    raise SystemExit(f"--resume: there is no table {name!r} to resume"
+    raise ValueError(f"--resume: there is no table {name!r} to resume"
                      + (f" and no checkpoint {checkpoint}" if checkpoint else " (and no --checkpoint)"))
 
 
@@ -336,8 +336,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         try:
             table, first, how = open_table(args.table, args.run, create=args.create_table, resume=args.resume,
                                            checkpoint=args.checkpoint)
-        except (FileExistsError, FileNotFoundError, ValueError) as exc:
-            raise SystemExit(f"swarm node leader: {exc}") from None
+        except (FileExistsError, FileNotFoundError) as exc:  # before anything started: one line, exit status 2
+            raise ValueError(str(exc)) from None
     try:
         node = Node(args, "leader")
         # with --resume, the crashed leader's token may stay until its lease runs out (a host lost)

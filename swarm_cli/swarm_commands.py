@@ -64,6 +64,8 @@ def node(ctx, role, node_args):
     except BaseException:
         abandon_open_nodes()  # whatever stopped the node, the process must be able to exit
         raise
+    if role == "router":  # it runs until it is stopped: a signal is its normal end
+        sys.exit(code)
     sys.exit(stop_status() or code)  # stopped by a signal: 130 (SIGINT), 143 (SIGTERM), 129 (SIGHUP)
 
 

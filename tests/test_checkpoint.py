@@ -189,9 +189,9 @@ def test_the_leader_refuses_an_unreadable_or_misshapen_checkpoint(tmp_path):
     small = write_checkpoint(tmp_path / "small.npz", np.array([1, 2, 3], np.float32), run, 42)
     (tmp_path / "trunc.npz").write_bytes(small.read_bytes()[:40])
     try:
-        with pytest.raises(SystemExit, match=r"holds a table of shape \(3,\)"):
+        with pytest.raises(ValueError, match=r"holds a table of shape \(3,\)"):
             open_table(name, run, create=False, resume=True, checkpoint=str(small))
-        with pytest.raises(SystemExit, match="cannot restore from"):
+        with pytest.raises(ValueError, match="cannot restore from"):
             open_table(name, run, create=False, resume=True, checkpoint=str(tmp_path / "trunc.npz"))
         assert not _exists(name)
     finally:

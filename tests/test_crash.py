@@ -122,9 +122,9 @@ def test_the_leader_resumes_from_the_segment_or_the_checkpoint_or_refuses(tmp_pa
         assert r.episode == 12 and np.count_nonzero(r.q) == 1
         r.close()
         r.unlink()
-        with pytest.raises(SystemExit, match="no table"):
+        with pytest.raises(ValueError, match="no table"):
             open_table(name, run, create=False, resume=True, checkpoint=None)
-        with pytest.raises(SystemExit, match="from run"):
+        with pytest.raises(ValueError, match="from run"):
             open_table(name, "another", create=False, resume=True, checkpoint=str(ck))
         r, first, how = open_table(name, run, create=True, resume=True, checkpoint=str(tmp_path / "none.npz"))
         assert (first, how) == (0, "created") and np.count_nonzero(r.q) == 0
