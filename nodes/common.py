@@ -62,9 +62,29 @@ def add_common(p: argparse.ArgumentParser, role: str) -> None:
                    help="Encoding of the tick's messages (leader_state, follower_state, transition, ack): the "
                         "documented binary layout (default) or JSON; every node reads both (docs/emulator.md, "
                         "shared/binary.py); env FLOCK_WIRE.")
+    p.add_argument("--wait-peers", default="",
+                   help="Comma-separated roles (e.g. recorder,planner) this node must be linked with before it "
+                        "declares itself ready, and so before a leader waiting for it starts the run: in a mesh of "
+                        "peers a node sees another's liveliness token once the two are linked, and only then do its "
+                        "messages reach it. Waited for up to PEER_WAIT (10 s), then the node goes on and says so. "
+                        "`swarm up` gives its followers the recorder and planner, and its planner and evaluator the "
+                        "recorder, so that the recording and the planner's samples start with the run.")
     p.add_argument("--faults", default=None,
                    help="Faults injected where this node receives (TOML file or inline TOML; docs/emulator.md, "
                         "\"Faults on any link\"; default: env FLOCK_FAULTS). The recorder is never faulted.")
+
+
+PEER_ROLES = ("leader", "follower", "planner", "evaluator", "recorder")
+PEER_WAIT = 10.0
+"""Longest wait [s] of ``--wait-peers`` for the nodes it names."""
+
+
+def peer_roles(text: str | None) -> tuple[str, ...]:
+    """The roles of ``--wait-peers`` (ValueError for one that is not a node's role)."""
+    roles = tuple(r for r in (text or "").split(",") if r)
+    if bad := [r for r in roles if r not in PEER_ROLES]:
+        raise ValueError(f"--wait-peers: {', '.join(bad)} is no role; roles: {', '.join(PEER_ROLES)}")
+    return roles
 
 
 def load_faults(source: str | None, run: str | None = None) -> FaultConfig:
@@ -157,6 +177,7 @@ class Node:
         self.name = check_node(args.node or f"{role}-{os.getpid()}")
         self.keys = Keys(self.run)
         self.faults = load_faults(getattr(args, "faults", None), args.run)
+        self.wait_peers = peer_roles(getattr(args, "wait_peers", ""))
         self.wire = wire_of(getattr(args, "wire", None))
         spec = spec_from(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect, args.zenoh_config)
         self.session = open_session(spec)
@@ -212,6 +233,7 @@ class Node:
         token is declared: a leader that sees the token may send its first tick before
         ``declare_token`` has returned here, and that tick must not be ignored."""
         if self.token is None:
+            self.link_peers()
             if self.role != "leader":
                 self.check_name_free()
             self.acting = True
@@ -221,6 +243,31 @@ class Node:
                 self.acting = False
                 raise
         self.status("running")
+
+    def link_peers(self, wait: float = PEER_WAIT) -> list[str]:
+        """Wait up to ``wait`` s until a node of each role of ``--wait-peers`` is seen (its token:
+        in a mesh of peers a token is seen once the two are linked, and a publication reaches a
+        peer only then); returns the roles still unseen, said on standard error. Ctrl-C or SIGTERM
+        meanwhile abandons the node (exit 128 + the signal's number)."""
+        t0 = time.monotonic()
+        said = t0
+        while True:
+            missing = [r for r in self.wait_peers
+                       if not any(x.ok is not None for x in
+                                  self.session.liveliness().get(self.keys.alive_role(r), timeout=1.0))]
+            if not missing:
+                return []
+            if time.monotonic() - t0 >= wait:
+                print(f"[{self.name}] no link to a {', '.join(missing)} after {wait:g} s (--wait-peers): going on; "
+                      "what this node sends reaches it only once they are linked", file=sys.stderr)
+                return missing
+            if time.monotonic() - said >= 2.0:
+                print(f"[{self.name}] waiting for a link to a {', '.join(missing)} (--wait-peers)", file=sys.stderr)
+                said = time.monotonic()
+            if self.stop.wait(0.05):
+                print(f"[{self.name}] stopped while waiting for a link to a {', '.join(missing)}", file=sys.stderr)
+                self.abandon()
+                raise SystemExit(stop_status() or 130)
 
     def check_name_free(self, wait: float | None = None) -> None:
         """Raise ValueError if another node of this role and name is alive in the run (its token

@@ -266,23 +266,29 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
              str(cfg.episodes)]
     specs: list[tuple[str, str, list[str]]] = []
     rec_path = out / f"{run}.mcap"
+    # linked, before they are ready, with the nodes that must hear them from the first tick: the recorder
+    # (every message), the planner (the followers' transitions); Zenoh's gossip links the mesh meanwhile
+    hear_all = ["--wait-peers", "recorder"] if cfg.recorder else []
+    hear_followers = ["--wait-peers", ",".join(r for r, on in (("recorder", cfg.recorder), ("planner", cfg.planner))
+                                               if on)] if cfg.recorder or cfg.planner else []
     if cfg.recorder:
         specs.append(("recorder", "recorder", [*common, "--node", "recorder", *connect, "--out", str(rec_path)]))
     if cfg.evaluator:
-        ev_args = [*common, "--node", "evaluator", *connect, "--model", cfg.model, "--table", table_name,
+        ev_args = [*common, "--node", "evaluator", *connect, *hear_all, "--model", cfg.model, "--table", table_name,
                    "--stride", str(cfg.stride), "--settle-timeout", str(EVALUATOR_SETTLE)]
         if cfg.baseline:
             ev_args += ["--baseline", cfg.baseline]
         specs.append(("evaluator", "evaluator", ev_args))
     if cfg.planner:
-        specs.append(("planner", "planner", [*common, "--node", "planner", *connect, *model, "--table", table_name,
-                                             "--agents", str(cfg.planner_agents), "--budget", str(cfg.planner_budget),
-                                             "--mode", cfg.planner_mode, "--alpha", cfg.alpha]))
+        specs.append(("planner", "planner", [*common, "--node", "planner", *connect, *hear_all, *model, "--table",
+                                             table_name, "--agents", str(cfg.planner_agents), "--budget",
+                                             str(cfg.planner_budget), "--mode", cfg.planner_mode, "--alpha",
+                                             cfg.alpha]))
     for i in range(cfg.followers):
-        specs.append(("follower", follower_name(i), [*common, "--node", follower_name(i), *connect, *model, "--table",
-                                                     table_name, "--count", str(cfg.count), "--first-id",
-                                                     str(i * cfg.count), "--alpha", cfg.alpha, "--staleness",
-                                                     cfg.staleness]))
+        specs.append(("follower", follower_name(i), [*common, "--node", follower_name(i), *connect, *hear_followers,
+                                                     *model, "--table", table_name, "--count", str(cfg.count),
+                                                     "--first-id", str(i * cfg.count), "--alpha", cfg.alpha,
+                                                     "--staleness", cfg.staleness]))
     wait_roles = ",".join(r for r, on in (("evaluator", cfg.evaluator), ("recorder", cfg.recorder),
                                           ("planner", cfg.planner)) if on)
     leader_args = [*common, "--node", "leader", "--zenoh-listen", endpoint, *model, "--clock", cfg.clock, "--speed",

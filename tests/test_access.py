@@ -231,7 +231,7 @@ def test_wrong_or_missing_credentials_neither_receive_nor_join(usrpwd_run):
     for name in ("wrong", "none"):
         assert usrpwd_run["taps"][name] == [] and usrpwd_run["peers"][name] == 0, name
     code, out, err = usrpwd_run["intruder"]
-    assert code == 143, err[-2000:]  # stopped by the test's SIGTERM, having never flown
+    assert code == 143, (code, err[-2000:])  # stopped by the test's SIGTERM, having never flown
     intruder = _last_json(out)
     assert intruder["ticks"] == 0 and intruder["updates"] == 0  # it never received a tick
     # and the leader never counted it: every episode started with the one authenticated follower.

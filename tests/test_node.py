@@ -305,3 +305,29 @@ def test_a_node_acts_from_the_moment_its_token_can_be_seen():
     finally:
         node.session = real
         node.close({})
+
+
+def test_wait_peers_waits_for_a_link_to_each_role_named(capsys):
+    """--wait-peers: a node waits, before it is ready, until it sees a token of each role named (in a
+    mesh of peers, once the two are linked); with none to be seen it goes on after the wait and says
+    so; a name that is no role is refused."""
+    from nodes.common import peer_roles
+
+    assert peer_roles("recorder,planner") == ("recorder", "planner") and peer_roles("") == ()
+    with pytest.raises(ValueError, match="--wait-peers: recordr is no role"):
+        peer_roles("recordr")
+    args = argparse.Namespace(run=RUN, node="wp", zenoh_mode=None, zenoh_listen="tcp/127.0.0.1:0",
+                              zenoh_connect=None, zenoh_config=None, faults=None, wire=None, wait_peers="recorder")
+    node = Node(args, "follower")
+    try:
+        t0 = time.monotonic()
+        assert node.link_peers(wait=0.5) == ["recorder"] and time.monotonic() - t0 >= 0.5
+        assert "no link to a recorder after 0.5 s (--wait-peers): going on" in capsys.readouterr().err
+        tok = node.session.liveliness().declare_token(node.keys.alive("recorder", "rec"))  # seen as soon as it exists
+        try:
+            t0 = time.monotonic()
+            assert node.link_peers(wait=5.0) == [] and time.monotonic() - t0 < 2.0
+        finally:
+            tok.undeclare()
+    finally:
+        node.close({})
