@@ -16,6 +16,7 @@ test_swarm_up_crash.py.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -169,10 +170,20 @@ def test_a_checkpoint_that_cannot_be_written_leaves_the_run_going_and_the_leader
 
 
 # --- the recorder never overwrites ----------------------------------------------------------
-def _leader_proc(run: str, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "swarm_cli.main", "node", "leader", "--run", run, "--node",
-                             "leader", "--table", f"flocking-{run}", "--create-table", "--steps", "5", *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+@contextlib.contextmanager
+def _leader_proc(run: str, *extra: str):
+    """A `swarm node leader` creating flocking-RUN; killed (if still running) and its table removed
+    when the block ends, whatever happened in it."""
+    p = subprocess.Popen([sys.executable, "-m", "swarm_cli.main", "node", "leader", "--run", run, "--node",
+                          "leader", "--table", f"flocking-{run}", "--create-table", "--steps", "5", *extra],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        yield p
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+        _unlink(f"flocking-{run}")
 
 
 def test_a_new_run_never_replaces_a_checkpoint_it_did_not_write(tmp_path):
@@ -192,18 +203,12 @@ def test_a_new_run_never_replaces_a_checkpoint_it_did_not_write(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "exists (run 'someoneelse', episode 250)" in r.stderr, r.stderr[-2000:]
     assert "--overwrite-checkpoint" in r.stderr and not (SHM_DIR / f"flocking-{run}").exists()
-    p = _leader_proc(run, "--checkpoint", str(ck), "--overwrite-checkpoint", "--episodes", "5",
-                     "--wait-followers", "1", "--startup-timeout", "600")
-    try:
+    with _leader_proc(run, "--checkpoint", str(ck), "--overwrite-checkpoint", "--episodes", "5",
+                      "--wait-followers", "1", "--startup-timeout", "600") as p:
         wait_for(lambda: (SHM_DIR / f"flocking-{run}").exists(), 60, "the leader's table")
         time.sleep(1.0)  # in its startup wait, for a follower that never comes
         p.send_signal(signal.SIGINT)
         out, err = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.communicate()
-        _unlink(f"flocking-{run}")
     assert p.returncode == 130, err[-2000:]
     assert "stopped before its first episode: no checkpoint written" in err
     assert ck.read_bytes() == before and json.loads(out.strip().splitlines()[-1])["checkpoints"] == 0
@@ -219,19 +224,13 @@ def test_a_signal_while_the_leader_makes_its_table_leaves_no_half_made_segment(s
     restart for a minute."""
     run = f"tw{os.getpid()}{int(sig)}"
     seg = SHM_DIR / f"flocking-{run}"
-    p = _leader_proc(run, "--episodes", "5", "--wait-followers", "1")
-    try:
+    with _leader_proc(run, "--episodes", "5", "--wait-followers", "1") as p:
         t_end = time.time() + 60
         while not seg.exists() and p.poll() is None and time.time() < t_end:
             time.sleep(0.0005)
         assert seg.exists(), p.communicate()[1][-2000:]
         p.send_signal(sig)
         _, err = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.communicate()
-        _unlink(f"flocking-{run}")
     assert p.returncode == 128 + sig and "Traceback" not in err, err[-2000:]
     assert not seg.exists()
 
