@@ -285,7 +285,8 @@ class Node:
     def tokens_after(self, key: str, wait: float, what: str) -> list[str]:
         """The names (last key segment) of the liveliness tokens matching ``key``, asked again every
         0.2 s until none is left or ``wait`` s have passed. Ctrl-C or SIGTERM meanwhile abandons
-        the node and exits with status 130, saying it was waiting for ``what`` to go."""
+        the node and exits with 128 + the signal's number (:func:`stop_status`), saying it was
+        waiting for ``what`` to go."""
         t_end = time.monotonic() + wait
         while True:
             names = sorted({str(r.ok.key_expr).rsplit("/", 1)[-1]
