@@ -362,10 +362,10 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
         if stopped_by_user:
             summary["signal"] = signals.signum
         code = watched.get("leader_stopped")
-        if code is not None and not stopped_by_user:  # the run was cut short from outside: not a success
-            done = (summary["node_summaries"].get("leader") or {}).get("episodes", "?")
-            watched["failed"] = (f"the leader was stopped by a signal (exit code {code}) after {done} of "
-                                 f"{cfg.episodes} episodes")
+        done = (summary["node_summaries"].get("leader") or {}).get("episodes")
+        if code is not None and not stopped_by_user and done != cfg.episodes:  # cut short from outside: no success
+            watched["failed"] = (f"the leader was stopped by a signal (exit code {code}) after "
+                                 f"{'?' if done is None else done} of {cfg.episodes} episodes")
         if watched["failed"]:
             summary["failed"] = watched["failed"]
     if cfg.recorder:
