@@ -215,6 +215,14 @@ def test_a_new_run_never_replaces_a_checkpoint_it_did_not_write(tmp_path):
     assert not (SHM_DIR / f"flocking-{run}").exists()
 
 
+def test_a_leader_with_nothing_to_resume_says_so_in_one_line_with_status_2():
+    run = f"nr{os.getpid()}"
+    r = subprocess.run([sys.executable, "-m", "swarm_cli.main", "node", "leader", "--run", run, "--table",
+                        f"flocking-{run}", "--resume"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert r.stderr.startswith(f"swarm node leader: error: --resume: there is no table 'flocking-{run}' to resume")
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_a_signal_while_the_leader_makes_its_table_leaves_no_half_made_segment(sig):
     """The stop signals are caught from the moment `swarm node` has parsed its role: one that comes
