@@ -32,11 +32,12 @@ offset  size   type        field
 
 The creator writes every field and the magic last, so a half-initialised segment is rejected
 by :meth:`SharedQTable.attach` as "bad magic". The episode counter and the writer count are read
-and written with plain aligned 8-byte loads/stores through a numpy uint64 view of the header. An
-increment (``writers += 1``) is a read-modify-write that is **not atomic**: two processes
-attaching at the same instant may lose one increment, and a process that crashes never
-decrements. Both fields are informational (progress display, ``swarm clean`` listings), never
-used for synchronisation or lifetime decisions.
+and written with plain aligned 8-byte loads/stores through a numpy uint64 view of the header.
+The writer count is changed (``+1`` on attach, ``-1`` on close) under an exclusive ``flock`` of
+the segment, so processes attaching or closing at the same instant lose no count (attach and
+close are rare: the table's updates take no lock); a process that crashes never decrements.
+Both fields are informational (progress display, ``swarm clean`` listings), never used for
+synchronisation or lifetime decisions.
 
 Permissions
 -----------
@@ -81,6 +82,7 @@ stale ones (``swarm clean``).
 from __future__ import annotations
 
 import errno
+import fcntl
 import inspect
 import math
 import mmap
@@ -289,6 +291,25 @@ def _table_flat(shm: shared_memory.SharedMemory, shape: tuple[int, ...]) -> np.n
     return np.frombuffer(shm._mmap, dtype="<f4", count=math.prod(shape), offset=DATA_OFFSET)
 
 
+def _add_writers(shm: shared_memory.SharedMemory, hdr: np.ndarray, delta: int) -> None:
+    """``writers += delta`` (never below 0) under an exclusive ``flock`` of the segment, so that
+    concurrent attaches and closes lose no count; without a descriptor, or where flock fails, as
+    before, unlocked."""
+    fd = getattr(shm, "_fd", -1)
+    locked = False
+    if fd is not None and fd >= 0:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            locked = True
+        except OSError:
+            pass  # informational only: counted unlocked rather than not at all
+    try:
+        hdr[_WRITERS_WORD] = np.uint64(max(0, int(hdr[_WRITERS_WORD]) + delta))
+    finally:
+        if locked:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+
+
 def _reserve(fd: int, size: int, name: str) -> None:
     """Reserve the segment's pages now (``posix_fallocate``). ftruncate only sets the size: on a
     /dev/shm too small for the table (Docker's default is 64 MB) the first write to a page that
@@ -433,7 +454,7 @@ class SharedQTable:
             shm.close()
             raise
         if writer:
-            self._hdr[_WRITERS_WORD] += np.uint64(1)  # not atomic; informational
+            _add_writers(shm, self._hdr, 1)
         return self
 
     @classmethod
@@ -546,9 +567,7 @@ class SharedQTable:
             return
         self._closed = True
         if self._writer:
-            w = self._hdr[_WRITERS_WORD]
-            if w > 0:
-                self._hdr[_WRITERS_WORD] = w - np.uint64(1)  # not atomic; informational
+            _add_writers(self._shm, self._hdr, -1)
         self._hdr = self._q = self._flat = None
         shm, self._shm = self._shm, None
         try:

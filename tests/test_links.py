@@ -399,8 +399,9 @@ def test_followers_end_when_every_clock_message_is_lost_and_delays_are_delivered
     # the planner sees the ticks on another key, which Zenoh delivers on another thread, in no
     # fixed order with the transitions (the more so while the planner's kernel takes both
     # cores); if that episode's ticks are taken in before its transitions, all of them wait for
-    # ticks that never come (seen once in CI)
-    assert lt["pending"] <= STEPS and lt["delivered"] == lt["offered"] - lt["pending"] > 0
+    # ticks that never come (seen once in CI), and on a busy host some of the episode before's too
+    # (42 pending, seen once in CI on 2026-12-14: Zenoh handed them over after the last episode's ticks)
+    assert lt["pending"] <= 2 * STEPS and lt["delivered"] == lt["offered"] - lt["pending"] > 0
     for i in range(2):
         ft = by[("planner", f"follower/follower-{i}/transition")]
         assert ft["unit"] == "ms" and ft["delayed"] == ft["offered"] > 0 and ft["balanced"]
