@@ -26,6 +26,7 @@ Ends with one JSON line. Targets (issue 4): ≥ 1000 lockstep ticks/s; the plann
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
@@ -111,12 +112,10 @@ def shm_huge() -> str:
 
 def _pmd_mapped_kb(pid: str) -> int:
     """kB of shared memory this process maps in 2-MB pages (ShmemPmdMapped), 0 if unknown."""
-    try:
+    with contextlib.suppress(OSError, ValueError, IndexError):  # a process gone, or a kernel without the field
         for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
             if line.startswith("ShmemPmdMapped:"):
                 return int(line.split()[1])
-    except (OSError, ValueError, IndexError):
-        pass
     return 0
 
 

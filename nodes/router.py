@@ -20,6 +20,10 @@ from shared.session import build_config, spec_from
 
 from .common import on_stop_signals
 
+SIGNAL_IS_ITS_END = True
+"""A router runs until it is stopped: ``swarm node router`` exits 0 on a stop signal, where every
+other node exits 128 + the signal's number."""
+
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 

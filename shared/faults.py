@@ -239,15 +239,17 @@ def key_matches(pattern: str, key: str) -> bool:
     return rec(0, 0)
 
 
-def _intersects(p: list[str], t: list[str | None], i: int = 0, j: int = 0) -> bool:
-    """Whether pattern segments ``p`` can match a key of template ``t`` (None: any one segment)."""
+def _intersects(p: list[str], t: list[str | None], every: bool = False, i: int = 0, j: int = 0) -> bool:
+    """Whether pattern segments ``p`` can match a key of template ``t`` (None: any one segment), or,
+    with ``every``, match every key of it."""
     if i == len(p):
         return j == len(t)
     if p[i] == "**":
-        return any(_intersects(p, t, i + 1, jj) for jj in range(j, len(t) + 1))
+        return any(_intersects(p, t, every, i + 1, jj) for jj in range(j, len(t) + 1))
     if j == len(t):
         return False
-    return (t[j] is None or fnmatch.fnmatchcase(t[j], p[i])) and _intersects(p, t, i + 1, j + 1)
+    ok = (p[i] == "*" or not every) if t[j] is None else fnmatch.fnmatchcase(t[j], p[i])
+    return ok and _intersects(p, t, every, i + 1, j + 1)
 
 
 def matches_some_message_key(pattern: str, run: str | None = None) -> bool:
@@ -389,18 +391,6 @@ def _link_classes() -> list[tuple[list[str | None], str]]:
     return out
 
 
-def _covers(p: list[str], t: list[str | None], i: int = 0, j: int = 0) -> bool:
-    """Whether pattern segments ``p`` match *every* key of template ``t`` (None: any one segment)."""
-    if i == len(p):
-        return j == len(t)
-    if p[i] == "**":
-        return any(_covers(p, t, i + 1, jj) for jj in range(j, len(t) + 1))
-    if j == len(t):
-        return False
-    ok = p[i] == "*" if t[j] is None else fnmatch.fnmatchcase(t[j], p[i])
-    return ok and _covers(p, t, i + 1, j + 1)
-
-
 def _shadowing(earlier: list[FaultRule], pattern: str, receiver: str | None) -> list[int]:
     """The earlier rules that, between them, name every link a new rule (``pattern`` at
     ``receiver``) can name, each kind of link (:func:`_link_classes`) wholly by one of them; []
@@ -411,7 +401,7 @@ def _shadowing(earlier: list[FaultRule], pattern: str, receiver: str | None) -> 
     for tmpl, role in _link_classes():
         if not _intersects(segs, tmpl) or (receiver is not None and receiver in RECEIVER_ROLES and receiver != role):
             continue  # not a link of the new rule (a glob of node names may be at any role)
-        j = next((j for j, r in enumerate(earlier) if _covers(r.pattern.split("/"), tmpl)
+        j = next((j for j, r in enumerate(earlier) if _intersects(r.pattern.split("/"), tmpl, every=True)
                   and (r.receiver is None or r.receiver == role)), None)
         if j is None:
             return []

@@ -64,7 +64,7 @@ def node(ctx, role, node_args):
     except BaseException:
         abandon_open_nodes()  # whatever stopped the node, the process must be able to exit
         raise
-    if role == "router":  # it runs until it is stopped: a signal is its normal end
+    if getattr(mod, "SIGNAL_IS_ITS_END", False):  # the router: a signal is its normal end
         sys.exit(code)
     sys.exit(stop_status() or code)  # stopped by a signal: 130 (SIGINT), 143 (SIGTERM), 129 (SIGHUP)
 

@@ -269,8 +269,8 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
     # linked, before they are ready, with the nodes that must hear them from the first tick: the recorder
     # (every message), the planner (the followers' transitions); Zenoh's gossip links the mesh meanwhile
     hear_all = ["--wait-peers", "recorder"] if cfg.recorder else []
-    hear_followers = ["--wait-peers", ",".join(r for r, on in (("recorder", cfg.recorder), ("planner", cfg.planner))
-                                               if on)] if cfg.recorder or cfg.planner else []
+    heard_by = [r for r, on in (("recorder", cfg.recorder), ("planner", cfg.planner)) if on]
+    hear_followers = ["--wait-peers", ",".join(heard_by)] if heard_by else []
     if cfg.recorder:
         specs.append(("recorder", "recorder", [*common, "--node", "recorder", *connect, "--out", str(rec_path)]))
     if cfg.evaluator:
