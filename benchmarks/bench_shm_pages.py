@@ -1,13 +1,16 @@
 """What the shared-memory table costs the planner: the in-process planner (``Trainer._plan``) on
 its private table (NumPy memory, in 2-MB transparent huge pages where the kernel gives them),
-against the same planner on a copy of that table in ``/dev/shm`` (the emulator's
-:class:`shared.qtable.SharedQTable`), alternated pass by pass in one process, from the same
-table and the same random streams. ``/dev/shm`` is tmpfs, whose ``huge=`` mount option (default
-``never``) decides whether the shared copy gets 2-MB pages; the run says which it got.
+against the same planner on two copies of that table in ``/dev/shm`` (the emulator's
+:class:`shared.qtable.SharedQTable`): one as the nodes make it (put in 2-MB pages with
+``MADV_COLLAPSE`` where the kernel allows, whatever ``/dev/shm``'s ``huge=`` mount option), and
+one made with ``huge_pages=False`` (4-kB pages unless the mount says otherwise). The three are
+alternated pass by pass in one process, from the same table and the same random streams; the run
+says how much of each shared copy is mapped in 2-MB pages.
 
     python benchmarks/bench_shm_pages.py [--threads 2] [--agents 400000] [--passes 6]
 
-Prints each pass's rate, the medians and the shared/private ratio; ends with one JSON line.
+Prints each pass's rates, the medians and each shared copy's ratio to the private table; ends with
+one JSON line.
 """
 
 from __future__ import annotations
@@ -25,11 +28,11 @@ from swarm.params import M1  # noqa: E402
 from swarm.trainer import EpisodeReport, LearnerConfig, Trainer, set_threads  # noqa: E402
 
 
-def _pages() -> dict[str, int]:
-    """kB of this process's memory in 2-MB pages: shared (the table in /dev/shm) and private."""
+def _anon_huge_kb() -> int:
+    """kB of this process's private memory in 2-MB pages."""
     with open("/proc/self/smaps_rollup") as f:
         rows = dict(line.split(":", 1) for line in f if ":" in line)
-    return {k: int(rows.get(k, "0 kB").split()[0]) for k in ("ShmemPmdMapped", "AnonHugePages")}
+    return int(rows.get("AnonHugePages", "0 kB").split()[0])
 
 
 def main() -> None:
@@ -45,10 +48,15 @@ def main() -> None:
     for _ in range(a.warmup):
         tr.run_episode()
     snapshot, ep0 = tr.q.copy(), tr.episode
-    table = SharedQTable.create(f"flocking-bench-pages-{os.getpid()}", "benchpages", init=snapshot)
+    tables = {"shared": SharedQTable.create(f"flocking-bench-pages-{os.getpid()}", "benchpages", init=snapshot),
+              "shared-4k": SharedQTable.create(f"flocking-bench-pages4k-{os.getpid()}", "benchpages", init=snapshot,
+                                               huge_pages=False)}
     try:
-        shared = Trainer(M1, cfg, q=table.q)
-        shared.model_f, shared.model_l = tr.model_f, tr.model_l  # the same internal models
+        arms = {"private": (tr, tr.q)}
+        for name, table in tables.items():
+            trainer = Trainer(M1, cfg, q=table.q)
+            trainer.model_f, trainer.model_l = tr.model_f, tr.model_l  # the same internal models
+            arms[name] = (trainer, table.q)
 
         def one_pass(trainer: Trainer, q) -> float:
             q[...] = snapshot
@@ -58,29 +66,29 @@ def main() -> None:
             trainer._plan(rep)
             return rep.planner_updates / rep.planner_seconds
 
-        one_pass(tr, tr.q)  # compile, and touch every page of both tables
-        one_pass(shared, table.q)
-        rates: dict[str, list[float]] = {"private": [], "shared": []}
+        for trainer, q in arms.values():  # compile, and touch every page of every table
+            one_pass(trainer, q)
+        rates: dict[str, list[float]] = {name: [] for name in arms}
         for i in range(a.passes):
-            for name, trainer, q in (("private", tr, tr.q), ("shared", shared, table.q)):
+            for name, (trainer, q) in arms.items():
                 rates[name].append(one_pass(trainer, q))
-            print(f"pass {i + 1}: private {rates['private'][-1] / 1e6:6.2f} M updates/s, shared "
-                  f"{rates['shared'][-1] / 1e6:6.2f} M/s -> {rates['shared'][-1] / rates['private'][-1]:.3f}",
-                  flush=True)
-        pages = _pages()
-        ratios = [s / p for s, p in zip(rates["shared"], rates["private"], strict=True)]
+            print(f"pass {i + 1}: " + ", ".join(f"{name} {rates[name][-1] / 1e6:6.2f}" for name in arms)
+                  + " M updates/s", flush=True)
+        huge = {name: table.huge_kb() for name, table in tables.items()}
+        ratios = {name: [s / p for s, p in zip(rates[name], rates["private"], strict=True)] for name in tables}
         med = {k: statistics.median(v) for k, v in rates.items()}
-        print(f"threads {a.threads}, {a.agents:,} planner followers a pass; in 2-MB pages: shared table "
-              f"{pages['ShmemPmdMapped']:,} kB of {table.q.nbytes // 1024:,}, private memory "
-              f"{pages['AnonHugePages']:,} kB")
-        print(f"median: private {med['private'] / 1e6:.2f} M updates/s, shared {med['shared'] / 1e6:.2f} M/s; "
-              f"shared / private per pass: median {statistics.median(ratios):.3f} "
-              f"({min(ratios):.3f}-{max(ratios):.3f})")
+        print(f"threads {a.threads}, {a.agents:,} planner followers a pass; in 2-MB pages: private memory "
+              f"{_anon_huge_kb():,} kB, " + ", ".join(f"{name} {kb:,} kB" for name, kb in huge.items())
+              + f" of {snapshot.nbytes // 1024:,}")
+        print("median: " + ", ".join(f"{k} {v / 1e6:.2f}" for k, v in med.items()) + " M updates/s")
+        for name, r in ratios.items():
+            print(f"{name} / private per pass: median {statistics.median(r):.3f} ({min(r):.3f}-{max(r):.3f})")
         print(json.dumps({"threads": a.threads, "agents": a.agents, "rates": rates, "ratios": ratios,
-                          "median_ratio": statistics.median(ratios), "pages_kb": pages}))
+                          "median_ratio": {k: statistics.median(v) for k, v in ratios.items()}, "huge_kb": huge}))
     finally:
-        table.close()
-        table.unlink()
+        for table in tables.values():
+            table.close()
+            table.unlink()
 
 
 if __name__ == "__main__":

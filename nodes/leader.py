@@ -350,6 +350,10 @@ def run_from_args(args: argparse.Namespace) -> int:
                                  f" (waited {resume_wait:g} s for it to go)" if args.resume else ""))
         if args.resume:  # said once no rival is left: a refused resumption resumes nothing
             print(f"[leader] resuming run {args.run} at episode {first} ({how} table {args.table})", file=sys.stderr)
+        if how in ("created", "restored") and table.collapse_error is not None:
+            from shared.qtable import table_pages_note
+
+            print(f"[leader] note: {table_pages_note(table)}", file=sys.stderr)
     except BaseException:
         if table is not None:
             table.close()

@@ -28,7 +28,12 @@ offset  size   type        field
 144     8      f64         created, unix time [s]
 152     104    --          reserved, zero
 256     ...    float32     the table, ``prod(shape)`` cells
+...     ...    --          zero, up to the segment's end (below)
 ======  =====  ==========  ===============================================================
+
+A segment of 2 MiB or more is made a whole number of 2 MiB long (the 80-MB table's, 80,373,856
+bytes, becomes 81,788,928), so that the kernel can map it in 2-MB pages (below, "Huge pages");
+readers take the table's size from the shape, never from the segment's.
 
 The creator writes every field and the magic last, so a half-initialised segment is rejected
 by :meth:`SharedQTable.attach` as "bad magic". The episode counter and the writer count are read
@@ -72,6 +77,17 @@ UNREGISTER). Caveat: children started with ``multiprocessing`` (spawn) share the
 concurrent register/unregister pairs from several of them can make that tracker print a harmless
 ``KeyError`` traceback. Children started with ``subprocess`` have their own tracker.
 
+Huge pages
+----------
+The creator asks the kernel to hold the segment in 2-MB pages (``madvise(MADV_COLLAPSE)``,
+Linux 6.1 and later), whatever the ``huge=`` option of the ``/dev/shm`` mount says (tmpfs's
+default, ``never``, gives 4-kB pages, and the planner's random reads of the 80-MB table then miss
+the TLB). The page cache then holds the table in 2-MB pages, and every process that maps it
+later gets them as well. It is best effort: where the kernel refuses (older kernels,
+``shmem_enabled`` set to ``deny``, no free 2-MB blocks) the table stays in 4-kB pages and works
+the same; :attr:`SharedQTable.collapse_error` says why, and :meth:`SharedQTable.huge_kb` what
+this process maps in 2-MB pages.
+
 Checkpoints and housekeeping
 ----------------------------
 :meth:`SharedQTable.checkpoint` and :meth:`SharedQTable.restore` use the atomic ``.npz`` files
@@ -81,15 +97,18 @@ stale ones (``swarm clean``).
 
 from __future__ import annotations
 
+import ctypes
 import errno
 import fcntl
 import inspect
 import math
 import mmap
 import os
+import platform
 import re
 import shutil
 import struct
+import sys
 import time
 from dataclasses import dataclass
 from multiprocessing import resource_tracker, shared_memory
@@ -116,6 +135,7 @@ __all__ = [
     "SHM_DIR",
     "SharedQTable",
     "read_header",
+    "table_pages_note",
     "validate_name",
 ]
 
@@ -140,6 +160,11 @@ _WRITERS_WORD = 17
 """Index of the writer count (byte 136)."""
 _CREATOR_WORD = 15
 """Index of the creator pid (byte 120); :meth:`SharedQTable.adopt` rewrites it."""
+HUGE_PAGE = 2 << 20
+"""Size of a transparent huge page (x86-64, arm64 with 4-kB base pages)."""
+MADV_COLLAPSE = getattr(mmap, "MADV_COLLAPSE", 25)
+"""madvise advice that makes a range's pages 2-MB pages now (Linux 6.1; Python's mmap names it
+from 3.12 on). For shmem it applies even where the mount's ``huge=`` option is ``never``."""
 _NAME_RE = re.compile(r"[A-Za-z0-9._-]{1,200}")
 _SHM_TRACK_KW = "track" in inspect.signature(shared_memory.SharedMemory.__init__).parameters
 
@@ -278,17 +303,74 @@ def _open_shm(name: str, create: bool, size: int = 0) -> shared_memory.SharedMem
     kw = {"track": False} if _SHM_TRACK_KW else {}
     shm = shared_memory.SharedMemory(name=name, create=create, size=size, **kw)
     _untrack(shm)
+    _align(shm)
     return shm
+
+
+_MAP_FIXED = 0x10
+_MAP_NORESERVE = 0x4000  # both as on x86-64 and arm64 (_align runs only there)
+_mmap_fn = None
+
+
+def _libc_mmap():
+    """libc's ``mmap``, which takes an address (Python's ``mmap.mmap`` does not)."""
+    global _mmap_fn
+    if _mmap_fn is None:
+        fn = ctypes.CDLL(None, use_errno=True).mmap
+        fn.restype = ctypes.c_void_p
+        fn.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_long]
+        _mmap_fn = fn
+    return _mmap_fn
+
+
+def _address(buf: Any) -> int:
+    view = ctypes.c_char.from_buffer(buf)
+    try:
+        return ctypes.addressof(view)
+    finally:
+        del view
+
+
+def _align(shm: shared_memory.SharedMemory) -> None:
+    """Map a segment of 2 MiB or more again at a 2-MB-aligned address, so that it can be mapped in
+    2-MB pages (module docstring, "Huge pages"; with tmpfs's ``huge=never`` the kernel places a
+    file's mapping anywhere). A private, unreserved anonymous mapping one huge page longer than the
+    segment is made with Python's ``mmap``; the segment is mapped over its aligned part
+    (``MAP_FIXED``); that ``mmap`` object then stands for the segment's (``shm._mmap``; ``shm.buf``
+    is the segment's part of it, at ``shm._flock_base``), and closing it unmaps both. On any
+    failure the mapping ``SharedMemory`` made is kept."""
+    size = shm.size
+    if size < HUGE_PAGE or not sys.platform.startswith("linux") or platform.machine() not in ("x86_64", "aarch64"):
+        return
+    try:
+        fn = _libc_mmap()
+        res = mmap.mmap(-1, size + HUGE_PAGE, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | _MAP_NORESERVE)
+    except (OSError, AttributeError, ValueError):
+        return
+    base = _address(res)
+    off = -base % HUGE_PAGE
+    got = fn(base + off, size, mmap.PROT_READ | mmap.PROT_WRITE, mmap.MAP_SHARED | _MAP_FIXED, shm._fd, 0)
+    if got != base + off:  # MAP_FAILED: the reservation is untouched
+        res.close()
+        return
+    shm._buf.release()
+    shm._mmap.close()
+    shm._mmap, shm._buf, shm._flock_base = res, memoryview(res)[off : off + size], off
+
+
+def _base(shm: shared_memory.SharedMemory) -> int:
+    """Offset of the segment's first byte in ``shm._mmap`` (0 unless :func:`_align` moved it)."""
+    return getattr(shm, "_flock_base", 0)
 
 
 def _header_words(shm: shared_memory.SharedMemory) -> np.ndarray:
     """The header as 32 little-endian u64 words (a view that pins the mapping)."""
-    return np.frombuffer(shm._mmap, dtype="<u8", count=HEADER_SIZE // 8, offset=0)
+    return np.frombuffer(shm._mmap, dtype="<u8", count=HEADER_SIZE // 8, offset=_base(shm))
 
 
 def _table_flat(shm: shared_memory.SharedMemory, shape: tuple[int, ...]) -> np.ndarray:
     """The table as a 1-D float32 view (pins the mapping, so close() can never leave it dangling)."""
-    return np.frombuffer(shm._mmap, dtype="<f4", count=math.prod(shape), offset=DATA_OFFSET)
+    return np.frombuffer(shm._mmap, dtype="<f4", count=math.prod(shape), offset=_base(shm) + DATA_OFFSET)
 
 
 def _add_writers(shm: shared_memory.SharedMemory, hdr: np.ndarray, delta: int) -> None:
@@ -330,6 +412,19 @@ def _reserve(fd: int, size: int, name: str) -> None:
                                  f"{size / 2**20:.0f} MiB{have} (in a container, raise --shm-size)") from None
 
 
+def _collapse(shm: shared_memory.SharedMemory) -> str | None:
+    """Put the segment's pages in 2-MB pages (``MADV_COLLAPSE``, see the module docstring); None
+    once done, else why not (the segment is unchanged and works the same in 4-kB pages)."""
+    madvise = getattr(shm._mmap, "madvise", None)
+    if madvise is None:  # pragma: no cover - not Linux
+        return "madvise is not available here"
+    try:
+        madvise(MADV_COLLAPSE, _base(shm), shm.size)  # the segment's part only, never _align's slack
+    except OSError as exc:
+        return f"MADV_COLLAPSE refused: {exc.strerror or exc}"
+    return None
+
+
 def _shm_unlink(name: str) -> None:
     """``shm_unlink`` without the resource tracker. Raises FileNotFoundError if it is gone."""
     if _posixshmem is not None:
@@ -360,6 +455,8 @@ class SharedQTable:
         self._writer = writer
         self._closed = False
         self._unlinked = False
+        self.collapse_error: str | None = None
+        """Why the creator's table is not in 2-MB pages (None: it is, or this handle attached)."""
         self._hdr = _header_words(shm)
         self._flat = _table_flat(shm, header.shape)
         self._q = self._flat.reshape(header.shape)
@@ -371,12 +468,15 @@ class SharedQTable:
 
     @classmethod
     def create(
-        cls, name: str, run_id: str, shape: tuple[int, ...] = Q_SHAPE, init: float | np.ndarray | None = None
+        cls, name: str, run_id: str, shape: tuple[int, ...] = Q_SHAPE, init: float | np.ndarray | None = None,
+        *, huge_pages: bool = True,
     ) -> SharedQTable:
         """Create the segment ``/dev/shm/<name>`` (mode 0600) and return the owner's handle.
 
         ``init``: None (all zeros), a scalar, or an array broadcastable to ``shape``; it must be
-        finite. The creator counts as one writer. Raises FileExistsError if the name is taken.
+        finite. The creator counts as one writer. ``huge_pages``: put the segment in 2-MB pages
+        where the kernel allows (module docstring, "Huge pages"; ``collapse_error`` says why not).
+        Raises FileExistsError if the name is taken.
         """
         validate_name(name)
         rid = _run_id_bytes(run_id)
@@ -389,6 +489,8 @@ class SharedQTable:
             if not np.isfinite(init_arr).all():
                 raise ValueError("init must be finite")
         size = DATA_OFFSET + 4 * math.prod(shape)
+        if huge_pages and size >= HUGE_PAGE:  # the kernel aligns a mapping to 2 MB only if its length is
+            size = -(-size // HUGE_PAGE) * HUGE_PAGE
         try:
             shm = _open_shm(name, create=True, size=size)
         except FileExistsError:
@@ -404,10 +506,12 @@ class SharedQTable:
                 q = _table_flat(shm, shape).reshape(shape)
                 q[...] = init_arr
                 q = None
+            collapse_error = _collapse(shm) if huge_pages else "not asked for (huge_pages=False)"
             header = _pack_header(shape, rid, os.getpid(), time.time())
             shm.buf[8 : len(header)] = header[8:]
             shm.buf[0:8] = header[:8]  # magic last: attachers reject a half-written header
             self = cls(shm, read_header(shm.buf, shm.size), owner=True, writer=True)
+            self.collapse_error = collapse_error
         except BaseException:
             q = None  # a view of the mapping would keep it from closing
             try:
@@ -546,6 +650,25 @@ class SharedQTable:
         self._check_open()
         return read_header(self._shm.buf)
 
+    def huge_kb(self) -> int:
+        """kB of the segment this process maps in 2-MB pages (``ShmemPmdMapped`` of its mapping in
+        /proc/self/smaps); 0 where that cannot be read."""
+        self._check_open()
+        start = self._flat.ctypes.data - DATA_OFFSET
+        try:
+            with open("/proc/self/smaps") as f:
+                inside = False
+                for line in f:
+                    head = line.split(None, 1)[0]
+                    if "-" in head and not head.endswith(":"):
+                        lo, hi = (int(v, 16) for v in head.split("-"))
+                        inside = lo <= start < hi
+                    elif inside and head == "ShmemPmdMapped:":
+                        return int(line.split()[1])
+        except (OSError, ValueError):
+            pass
+        return 0
+
     def _check_open(self) -> None:
         if self._closed:
             raise ValueError(f"Q-table handle {self._name!r} is closed")
@@ -648,6 +771,12 @@ class SharedQTable:
         np.copyto(self._q, ck.q)
         self.episode = ck.episode
         return ck.episode
+
+
+def table_pages_note(table: SharedQTable) -> str:
+    """One line for a creator whose table did not go into 2-MB pages (``collapse_error``)."""
+    return (f"the table {table.name!r} is in 4-kB pages ({table.collapse_error}); it works the same, and the planner "
+            "plans a few % slower (docs/emulator.md, \"Huge pages\")")
 
 
 # --------------------------------------------------------------------------- processes

@@ -234,7 +234,7 @@ def faulted_nodes(followers: int, planner: bool, evaluator: bool) -> dict[str, s
 
 
 def launch(cfg: UpConfig, say) -> dict[str, Any]:
-    from shared.qtable import SHM_DIR, SharedQTable
+    from shared.qtable import SHM_DIR, SharedQTable, table_pages_note
     from shared.session import free_port
 
     check_out(cfg)
@@ -319,6 +319,9 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
                 shutil.rmtree(out, ignore_errors=True)
             raise LaunchError(exc.strerror or str(exc)) from None
         signals.leave()
+        summary["table_huge_kb"] = table.huge_kb()  # of the launcher's mapping: 0 if not in 2-MB pages
+        if table.collapse_error is not None:
+            print(f"swarm up: note: {table_pages_note(table)}", file=sys.stderr)
         # the leader listens; start it first so the others have an endpoint to connect to
         for role, name, args in [("leader", "leader", leader_args), *specs]:
             log = out / f"{name}.log"

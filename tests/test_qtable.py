@@ -116,7 +116,9 @@ def test_create_attach_round_trip_and_header_bytes():
 
         # The documented byte layout, read back independently of the module's struct format.
         raw = (SHM_DIR / name).read_bytes()
-        assert len(raw) == DATA_OFFSET + 4 * int(np.prod(Q_SHAPE)) and DATA_OFFSET == 256
+        n_table = DATA_OFFSET + 4 * int(np.prod(Q_SHAPE))
+        assert len(raw) == 81_788_928 == -(-n_table // 2**21) * 2**21 and DATA_OFFSET == 256  # whole 2 MiB
+        assert raw[n_table:] == bytes(len(raw) - n_table)
         assert raw[0:8] == b"FLOCKQT\0"
         assert struct.unpack_from("<III", raw, 8) == (1, 1, len(Q_SHAPE))
         assert struct.unpack_from("<8Q", raw, 24) == Q_SHAPE + (0,)
@@ -124,7 +126,7 @@ def test_create_attach_round_trip_and_header_bytes():
         assert struct.unpack_from("<QQQ", raw, 120) == (os.getpid(), 123456789012, 2)
         assert abs(struct.unpack_from("<d", raw, 144)[0] - h.created) < 1e-6
         assert raw[152:256] == bytes(104)
-        assert struct.unpack_from("<f", raw, 256 + 4 * (len(raw) // 4 - 65))[0] == -7.5  # flat[-1]
+        assert struct.unpack_from("<f", raw, n_table - 4)[0] == -7.5  # flat[-1]
         assert struct.unpack_from("<f", raw, 256 + 4 * int(np.ravel_multi_index((10, 20, 3, 1, 2, 0, 2), Q_SHAPE)))[
             0
         ] == np.float32(1.25)
@@ -279,6 +281,89 @@ def test_close_with_outstanding_views_does_not_unmap_under_them():
         del view, flat
         t.close()
         t.unlink()
+    finally:
+        _remove(name)
+
+
+# --------------------------------------------------------------------------- huge pages
+
+_HUGE_CHILD = """
+import sys
+from shared.qtable import SharedQTable
+a = SharedQTable.attach(sys.argv[1], "r-huge")
+total = float(a.flat[::1024].sum(dtype="f8"))  # touches every page
+print(a.huge_kb(), (a.flat.ctypes.data - 256) % 2**21, total, float(a.flat[12345]))
+a.flat[777] = -2.5
+a.close()
+"""
+
+
+def test_the_table_is_mapped_in_2mb_pages_by_its_creator_and_every_attacher():
+    """MADV_COLLAPSE (Linux >= 6.1) on a 2-MB-aligned mapping puts the table in 2-MB pages even on a
+    /dev/shm mounted huge=never (tmpfs's default); the values survive it, and another process's
+    mapping gets the same pages."""
+    name = _name()
+    init = (np.arange(int(np.prod(Q_SHAPE)), dtype=np.float32) % 1000.0).reshape(Q_SHAPE)
+    try:
+        with SharedQTable.create(name, "r-huge", init=init) as t:
+            kernel = tuple(int(v) for v in os.uname().release.split("-")[0].split(".")[:2])
+            if t.collapse_error is not None and kernel < (6, 1):  # MADV_COLLAPSE came with Linux 6.1
+                pytest.skip(f"kernel {os.uname().release}: {t.collapse_error}")
+            assert t.collapse_error is None
+            assert (t.flat.ctypes.data - DATA_OFFSET) % 2**21 == 0
+            assert t.huge_kb() == 81_788_928 // 1024  # the whole segment, 39 pages of 2 MB
+            assert np.array_equal(t.q, init)
+            out = subprocess.run([sys.executable, "-c", _HUGE_CHILD, name], env=CHILD_ENV, capture_output=True,
+                                 text=True, timeout=120)
+            assert out.returncode == 0, out.stderr
+            kb, misalign, total, v = out.stdout.split()
+            assert int(kb) >= 78_000 and int(misalign) == 0
+            assert float(total) == float(init.reshape(-1)[::1024].sum(dtype="f8")) and float(v) == 345.0
+            assert t.flat[777] == np.float32(-2.5) and t.writers == 1
+    finally:
+        _remove(name)
+
+
+def test_without_huge_pages_or_when_the_aligned_mapping_fails_the_table_works_the_same(monkeypatch):
+    from shared import qtable
+
+    name = _name()
+    try:
+        with SharedQTable.create(name, "r", huge_pages=False) as t:
+            assert t.collapse_error == "not asked for (huge_pages=False)" and t.huge_kb() == 0
+            assert (SHM_DIR / name).stat().st_size == DATA_OFFSET + 4 * int(np.prod(Q_SHAPE))
+            t.flat[-1] = 1.0
+        monkeypatch.setattr(qtable, "_libc_mmap", lambda: (lambda *a: 2**64 - 1))  # MAP_FAILED
+        with SharedQTable.create(name, "r") as t:  # Python's own (unaligned) mapping is kept
+            assert not hasattr(t._shm, "_flock_base")
+            a = SharedQTable.attach(name, "r")
+            a.flat[-1] = 5.0
+            assert t.flat[-1] == 5.0 and t.q[0, 0, 0, 0, 0, 0, 0] == 0.0
+            a.close()
+        assert not _exists(name)
+    finally:
+        _remove(name)
+
+
+def test_an_aligned_mapping_stays_valid_under_outstanding_views_and_unmaps_with_them():
+    name = _name()
+    try:
+        t = SharedQTable.create(name, "r")
+        a = SharedQTable.attach(name)
+        assert hasattr(a._shm, "_flock_base")
+        view = a.q[60]
+        t.q[60, 0, 0, 0, 0, 0, 1] = 3.0
+        a.close()
+        assert view[0, 0, 0, 0, 0, 1] == 3.0  # would segfault if the mapping were gone
+        t.close()
+        t.unlink()
+        assert view[0, 0, 0, 0, 0, 1] == 3.0
+        start = view.ctypes.data
+        del view  # the last view: the reservation and the segment's mapping go with it
+        maps = Path("/proc/self/maps").read_text()
+        assert name not in maps
+        assert not any(int(r.split("-")[0], 16) <= start < int(r.split()[0].split("-")[1], 16)
+                       for r in maps.splitlines())
     finally:
         _remove(name)
 
