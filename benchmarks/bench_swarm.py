@@ -97,8 +97,9 @@ def fan_floor(n_echo: int = 5, rounds: int = 3000) -> dict[str, float]:
 
 
 def shm_huge() -> str:
-    """The ``huge=`` option of the /dev/shm mount (tmpfs): ``never`` (its default) gives the shared
-    table 4-kB pages, ``within_size`` or ``always`` 2-MB pages (transparent huge pages)."""
+    """The ``huge=`` option of the /dev/shm mount (tmpfs): ``never`` (its default) gives files 4-kB
+    pages, ``within_size`` or ``always`` 2-MB pages; the shared table asks for 2-MB pages on any
+    mount (``MADV_COLLAPSE``), and the per-node ``ShmemPmdMapped`` says what it got."""
     try:
         mounts = [line.split() for line in Path("/proc/mounts").read_text().splitlines()]
     except OSError:
@@ -168,9 +169,8 @@ def main() -> None:
     out = tempfile.mkdtemp(prefix="bench-swarm-")
     res: dict = {}
     res["shm_huge"] = shm_huge()
-    print(f"/dev/shm is mounted with huge={res['shm_huge']}: the shared table gets "
-          + ("2-MB pages" if res["shm_huge"] in ("always", "within_size") else "4-kB pages")
-          + " (docs/emulator.md, \"Huge pages\")")
+    print(f"/dev/shm is mounted with huge={res['shm_huge']}; the shared table asks for 2-MB pages on any mount "
+          "(docs/emulator.md, \"Huge pages\"): see \"in 2-MB pages\" per node at the end")
     rtt = zenoh_rtt()
     res["zenoh_rtt"] = rtt
     print(f"Zenoh round trip on loopback: median {rtt['median_s'] * 1e3:.3f} ms, p90 {rtt['p90_s'] * 1e3:.3f} ms "
