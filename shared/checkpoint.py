@@ -4,12 +4,15 @@ An uncompressed ``.npz`` (``np.savez``, no pickled objects): ``q`` (the table), 
 scalar), ``episode`` (u64 scalar), ``shape`` (i64), ``version`` (u32 scalar). It is written to a
 temporary file in the destination directory, fsynced, ``os.replace``d over the destination, and
 the directory fsynced: a reader sees either the old checkpoint or the new one, never a partial
-file. With writers active the snapshot is not a single point in time (cells are copied while
-they are updated), which Hogwild tolerates.
+file. The temporary file is ``.NAME.PID.XXXXXX.tmp``; a writer killed mid-write leaves it behind,
+and the next write of the same checkpoint removes it once that PID is dead. With writers active
+the snapshot is not a single point in time (cells are copied while they are updated), which
+Hogwild tolerates.
 """
 
 from __future__ import annotations
 
+import glob
 import os
 import tempfile
 import zipfile
@@ -47,6 +50,24 @@ def _fsync_dir(d: Path) -> None:
         os.close(fd)
 
 
+def _remove_dead_writers_files(path: Path) -> list[Path]:
+    """Remove the temporary files that writers of ``path`` killed mid-write left behind (80 MB each
+    for the swarm's table): ``.NAME.PID.XXXXXX.tmp`` whose PID is no longer alive. Returns them."""
+    from .qtable import _pid_alive
+
+    gone = []
+    head = f".{path.name}."
+    for tmp in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
+        pid = tmp.name[len(head):].split(".", 1)[0]
+        if pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid)):
+            try:
+                tmp.unlink()
+                gone.append(tmp)
+            except OSError:
+                pass
+    return gone
+
+
 def write_checkpoint(path: Path, q: np.ndarray, run_id: str, episode: int) -> Path:
     """Write ``q`` with its run id and episode to ``path`` atomically (module docstring).
 
@@ -55,7 +76,8 @@ def write_checkpoint(path: Path, q: np.ndarray, run_id: str, episode: int) -> Pa
     if not np.isfinite(q).all():
         raise ValueError(f"not writing checkpoint {path}: the table holds non-finite values (NaN or inf)")
     path = path.absolute()
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    _remove_dead_writers_files(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             np.savez(

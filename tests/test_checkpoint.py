@@ -11,7 +11,7 @@ import pytest
 from test_qtable import SMALL, _exists, _name, _remove
 
 from shared import qtable
-from shared.checkpoint import load_checkpoint
+from shared.checkpoint import load_checkpoint, write_checkpoint
 from shared.qtable import SHM_DIR, SharedQTable
 
 pytestmark = pytest.mark.skipif(not SHM_DIR.is_dir(), reason="needs /dev/shm (Linux POSIX shared memory)")
@@ -196,3 +196,39 @@ def test_the_leader_refuses_an_unreadable_or_misshapen_checkpoint(tmp_path):
         assert not _exists(name)
     finally:
         _remove(name)
+
+
+_KILLED_WRITER = """
+import os, sys, time
+from pathlib import Path
+import numpy as np
+from shared.checkpoint import write_checkpoint
+os.fsync = lambda fd: time.sleep(60)  # held mid-write, the temporary file written, until killed
+write_checkpoint(Path(sys.argv[1]), np.ones((3, 4), np.float32), "r", 1)
+"""
+
+
+def test_a_writer_killed_mid_write_leaves_a_file_that_the_next_write_removes(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    path = tmp_path / "q.npz"
+    child = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(path)])
+    t_end = time.time() + 60
+    while not list(tmp_path.glob(".q.npz.*.tmp")) and time.time() < t_end and child.poll() is None:
+        time.sleep(0.05)
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+    (left,) = tmp_path.glob(".q.npz.*.tmp")
+    assert left.name.startswith(f".q.npz.{child.pid}.") and left.stat().st_size > 0 and not path.exists()
+    kept = [tmp_path / f".q.npz.{os.getppid()}.abcdef.tmp",  # a live writer's (the parent of pytest is alive)
+            tmp_path / ".q.npz.abcdef.tmp",  # no pid: an older version's, left alone
+            tmp_path / f".other.npz.{child.pid}.abcdef.tmp"]  # another checkpoint's
+    for k in kept:
+        k.write_bytes(b"x")
+    write_checkpoint(path, np.zeros((3, 4), np.float32), "r", 2)
+    assert not left.exists() and all(k.exists() for k in kept)
+    assert load_checkpoint(path).episode == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["q.npz", *(k.name for k in kept)])
