@@ -41,8 +41,9 @@ and written with plain aligned 8-byte loads/stores through a numpy uint64 view o
 The writer count is changed (``+1`` on attach, ``-1`` on close) under an exclusive ``flock`` of
 the segment, so processes attaching or closing at the same instant lose no count (attach and
 close are rare: the table's updates take no lock); a process that crashes never decrements.
-Both fields are informational (progress display, ``swarm clean`` listings), never used for
-synchronisation or lifetime decisions.
+The same lock covers an attacher's check that the segment is still linked, and ``swarm clean``'s
+last look before it unlinks (:mod:`shared.segments`). Both fields are informational (progress
+display, ``swarm clean`` listings), never used for synchronisation or lifetime decisions.
 
 Permissions
 -----------
@@ -97,6 +98,7 @@ stale ones (``swarm clean``).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import errno
 import fcntl
@@ -373,23 +375,31 @@ def _table_flat(shm: shared_memory.SharedMemory, shape: tuple[int, ...]) -> np.n
     return np.frombuffer(shm._mmap, dtype="<f4", count=math.prod(shape), offset=_base(shm) + DATA_OFFSET)
 
 
-def _add_writers(shm: shared_memory.SharedMemory, hdr: np.ndarray, delta: int) -> None:
-    """``writers += delta`` (never below 0) under an exclusive ``flock`` of the segment, so that
-    concurrent attaches and closes lose no count; without a descriptor, or where flock fails, as
-    before, unlocked."""
-    fd = getattr(shm, "_fd", -1)
+@contextlib.contextmanager
+def _locked(fd: int | None):
+    """An exclusive ``flock`` of the segment held over the block: attach (its check that the
+    segment is still linked, and the writer count), close (the count) and ``swarm clean`` (its
+    last look and the unlink) take it, so none of them sees another half done. Without a
+    descriptor, or where flock fails, the block runs unlocked, as before."""
     locked = False
     if fd is not None and fd >= 0:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX)
             locked = True
         except OSError:
-            pass  # informational only: counted unlocked rather than not at all
+            pass  # the count is informational, and clean's last look still narrows the window
     try:
-        hdr[_WRITERS_WORD] = np.uint64(max(0, int(hdr[_WRITERS_WORD]) + delta))
+        yield
     finally:
         if locked:
             fcntl.flock(fd, fcntl.LOCK_UN)
+
+
+def _add_writers(shm: shared_memory.SharedMemory, hdr: np.ndarray, delta: int) -> None:
+    """``writers += delta`` (never below 0) under the segment's lock, so that concurrent attaches
+    and closes lose no count."""
+    with _locked(getattr(shm, "_fd", -1)):
+        hdr[_WRITERS_WORD] = np.uint64(max(0, int(hdr[_WRITERS_WORD]) + delta))
 
 
 def _reserve(fd: int, size: int, name: str) -> None:
@@ -542,23 +552,28 @@ class SharedQTable:
         except ValueError as e:  # an empty segment cannot even be mapped (its creator has not sized it yet)
             raise TableNotReady(f"segment {name!r} ({SHM_DIR / name}) is empty: {e}") from None
         try:
-            try:
-                header = read_header(shm.buf, shm.size)
-            except ValueError as e:
-                raise type(e)(f"segment {name!r}: {e}") from None
-            if shape is not None and header.shape != tuple(int(n) for n in shape):
-                raise ValueError(f"segment {name!r} holds a table of shape {header.shape}, expected {tuple(shape)}")
-            if run_id is not None and header.run_id != run_id:
-                raise ValueError(
-                    f"segment {name!r} belongs to run {header.run_id!r}, not {run_id!r}: a stale table from "
-                    "another run? (`swarm clean` removes stale segments)"
-                )
-            self = cls(shm, header, owner=False, writer=writer)
+            with _locked(shm._fd):  # mapped, so `swarm clean` keeps it from here on, unless it went already
+                if os.fstat(shm._fd).st_nlink == 0:
+                    raise FileNotFoundError(f"shared-memory Q-table {name!r} was removed (by `swarm clean`?) "
+                                            "while this process attached to it")
+                try:
+                    header = read_header(shm.buf, shm.size)
+                except ValueError as e:
+                    raise type(e)(f"segment {name!r}: {e}") from None
+                if shape is not None and header.shape != tuple(int(n) for n in shape):
+                    raise ValueError(f"segment {name!r} holds a table of shape {header.shape}, expected "
+                                     f"{tuple(shape)}")
+                if run_id is not None and header.run_id != run_id:
+                    raise ValueError(
+                        f"segment {name!r} belongs to run {header.run_id!r}, not {run_id!r}: a stale table from "
+                        "another run? (`swarm clean` removes stale segments)"
+                    )
+                self = cls(shm, header, owner=False, writer=writer)
+                if writer:
+                    self._hdr[_WRITERS_WORD] = np.uint64(int(self._hdr[_WRITERS_WORD]) + 1)
         except BaseException:
             shm.close()
             raise
-        if writer:
-            _add_writers(shm, self._hdr, 1)
         return self
 
     @classmethod

@@ -12,6 +12,7 @@ segment would block the reader).
 
 from __future__ import annotations
 
+import fcntl
 import os
 import stat
 import sys
@@ -133,24 +134,53 @@ def clean_stale(prefix: str = NAME_PREFIX, all: bool = False,
     """Remove the stale segments (module docstring; every matching one with ``all=True``).
 
     ``segments`` is a :func:`list_segments` listing to decide from (it is taken now if None); each
-    segment it finds stale is listed again just before it is unlinked (header and mappings), so
-    that one adopted or mapped since (a leader resumed meanwhile) is kept: what is left is a window
-    of that one look (milliseconds), not of the whole listing. Returns the names removed.
+    segment it finds stale is looked at again, under the segment's lock, just before it is
+    unlinked (:func:`_unlink_if_still_stale`), so that one adopted or mapped since (a leader
+    resumed meanwhile) is kept, and a process attaching at that instant either keeps it or is
+    told it is gone. Returns the names removed.
     """
     removed = []
     for seg in list_segments(prefix) if segments is None else segments:
         if not verdict(seg, all)[0]:
             continue
-        if not all:  # looked at again just before it goes: adopted or mapped since the listing, it is kept
-            now = [x for x in list_segments(seg["name"]) if x["name"] == seg["name"]]
-            if not now or not verdict(now[0])[0]:
-                continue
-        try:
-            _shm_unlink(seg["name"])
-        except FileNotFoundError:
-            continue
-        except OSError as e:
-            print(f"clean_stale: cannot remove {seg['name']}: {e}", file=sys.stderr)
-            continue
-        removed.append(seg["name"])
+        if all:
+            gone = _unlink(seg["name"])
+        else:
+            gone = _unlink_if_still_stale(seg["name"])
+        if gone:
+            removed.append(seg["name"])
     return removed
+
+
+def _unlink(name: str) -> bool:
+    try:
+        _shm_unlink(name)
+    except FileNotFoundError:
+        return False
+    except OSError as e:
+        print(f"clean_stale: cannot remove {name}: {e}", file=sys.stderr)
+        return False
+    return True
+
+
+def _unlink_if_still_stale(name: str) -> bool:
+    """Look at the segment again and unlink it if it is still stale, both under its lock
+    (:func:`shared.qtable._locked`, non-blocking: a segment locked by an attach or a close in
+    progress is kept). An attacher maps the segment before it takes the lock, then checks that
+    the segment is still linked: so either this look sees its mapping, or it finds the segment
+    gone and says so. Adopted or mapped since the listing, the segment is kept."""
+    try:
+        fd = os.open(SHM_DIR / name, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0))
+    except OSError:
+        return False  # gone meanwhile, or not a file to remove
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return False  # attached or closed at this instant: in use
+        except OSError:
+            pass  # no flock here: the last look alone
+        now = [x for x in list_segments(name) if x["name"] == name]
+        return bool(now) and verdict(now[0])[0] and _unlink(name)
+    finally:
+        os.close(fd)  # releases the lock

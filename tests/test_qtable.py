@@ -511,6 +511,41 @@ def test_clean_keeps_a_segment_mapped_between_its_listing_and_its_removal():
         _remove(dead)
 
 
+def test_clean_and_an_attach_at_the_same_instant_never_leave_a_node_on_a_removed_table(monkeypatch):
+    """The last window of `swarm clean`: its last look and the unlink happen under the segment's
+    lock; an attacher maps first, then takes the lock and checks the segment is still linked."""
+    import fcntl
+
+    from shared import qtable
+
+    dead = _name() + "-lock"
+    try:
+        p = _child(CREATE_AND_CRASH, dead, check=False)
+        assert p.returncode == 3, p.stderr
+        _wait_gone(_tracker_pid(p.stdout))
+        before = list_segments(prefix=dead)
+        # an attach holding the lock (between its mapping and its check): clean keeps the segment
+        fd = os.open(SHM_DIR / dead, os.O_RDONLY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            assert clean_stale(prefix=dead, segments=before) == [] and _exists(dead)
+        finally:
+            os.close(fd)
+        # clean's unlink landing between an attacher's mapping and its lock: the attacher is told
+        align = qtable._align
+
+        def align_then_removed(shm):
+            align(shm)
+            qtable._shm_unlink(shm.name.lstrip("/"))
+
+        monkeypatch.setattr(qtable, "_align", align_then_removed)
+        with pytest.raises(FileNotFoundError, match="was removed"):
+            SharedQTable.attach(dead, run_id="crashed", shape=SMALL)
+        assert not _exists(dead)
+    finally:
+        _remove(dead)
+
+
 # --------------------------------------------------------------------------- lock-free writers
 
 HAMMER = """
