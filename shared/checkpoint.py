@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import glob
 import os
+import re
 import tempfile
 import zipfile
 from dataclasses import dataclass
@@ -56,10 +57,11 @@ def _remove_dead_writers_files(path: Path) -> list[Path]:
     from .qtable import _pid_alive
 
     gone = []
-    head = f".{path.name}."
+    # exactly mkstemp's names (its random part has no dot): not a sibling's, ".NAME.20261214.npz.PID..."
+    ours = re.compile(re.escape(f".{path.name}.") + r"(\d+)\.[a-z0-9_]{8}\.tmp")
     for tmp in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
-        pid = tmp.name[len(head):].split(".", 1)[0]
-        if pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid)):
+        m = ours.fullmatch(tmp.name)
+        if m and int(m.group(1)) != os.getpid() and not _pid_alive(int(m.group(1))):
             try:
                 tmp.unlink()
                 gone.append(tmp)

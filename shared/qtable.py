@@ -355,9 +355,16 @@ def _align(shm: shared_memory.SharedMemory) -> None:
     if got != base + off:  # MAP_FAILED: the reservation is untouched
         res.close()
         return
-    shm._buf.release()
-    shm._mmap.close()
-    shm._mmap, shm._buf, shm._flock_base = res, memoryview(res)[off : off + size], off
+    view = memoryview(res)[off : off + size]
+    try:
+        shm._buf.release()
+        shm._mmap.close()  # BufferError if something else still exports it: keep it, drop ours
+    except BufferError:
+        shm._buf = memoryview(shm._mmap)
+        view.release()
+        res.close()
+        return
+    shm._mmap, shm._buf, shm._flock_base = res, view, off
 
 
 def _base(shm: shared_memory.SharedMemory) -> int:
@@ -428,6 +435,11 @@ def _collapse(shm: shared_memory.SharedMemory) -> str | None:
     madvise = getattr(shm._mmap, "madvise", None)
     if madvise is None:  # pragma: no cover - not Linux
         return "madvise is not available here"
+    if not hasattr(shm, "_flock_base"):
+        return "not mapped 2-MB aligned" + (" (smaller than one 2-MB page)" if shm.size < HUGE_PAGE else "")
+    # every 2-MB page mapped first: where the mount gave the file huge pages already (huge=within_size),
+    # MADV_COLLAPSE refuses a range that is in 2-MB pages but not yet mapped by this process
+    np.frombuffer(shm._mmap, np.uint8, count=shm.size, offset=_base(shm))[::HUGE_PAGE].sum()
     try:
         madvise(MADV_COLLAPSE, _base(shm), shm.size)  # the segment's part only, never _align's slack
     except OSError as exc:

@@ -223,9 +223,11 @@ def test_a_writer_killed_mid_write_leaves_a_file_that_the_next_write_removes(tmp
     child.wait()
     (left,) = tmp_path.glob(".q.npz.*.tmp")
     assert left.name.startswith(f".q.npz.{child.pid}.") and left.stat().st_size > 0 and not path.exists()
-    kept = [tmp_path / f".q.npz.{os.getppid()}.abcdef.tmp",  # a live writer's (the parent of pytest is alive)
-            tmp_path / ".q.npz.abcdef.tmp",  # no pid: an older version's, left alone
-            tmp_path / f".other.npz.{child.pid}.abcdef.tmp"]  # another checkpoint's
+    kept = [tmp_path / f".q.npz.{os.getppid()}.abcd_f12.tmp",  # a live writer's (the parent of pytest is alive)
+            tmp_path / ".q.npz.abcdef12.tmp",  # no pid: an older version's, left alone
+            tmp_path / f".other.npz.{child.pid}.abcdef12.tmp",  # another checkpoint's
+            # a sibling checkpoint "q.npz.20261214.npz" (its writer alive): not a file of "q.npz" with pid 20261214
+            tmp_path / f".q.npz.20261214.npz.{os.getppid()}.abcdef12.tmp"]
     for k in kept:
         k.write_bytes(b"x")
     write_checkpoint(path, np.zeros((3, 4), np.float32), "r", 2)

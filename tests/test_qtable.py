@@ -324,10 +324,40 @@ def test_the_table_is_mapped_in_2mb_pages_by_its_creator_and_every_attacher():
         _remove(name)
 
 
+_WITHIN_SIZE = """
+from shared.qtable import SharedQTable
+t = SharedQTable.create("NAME", "r")
+print(t.collapse_error, t.huge_kb())
+t.close()
+t.unlink()
+"""
+
+
+def test_on_a_dev_shm_mounted_huge_within_size_a_new_table_is_in_2mb_pages_and_says_so():
+    """There the mount gives the file 2-MB pages already, and MADV_COLLAPSE refuses a range not yet
+    mapped by the caller: the creator maps every 2-MB page first (a table created without init used
+    to report "4-kB pages" while it was in 2-MB pages). Needs root, for a private mount namespace."""
+    import shutil
+
+    if os.geteuid() != 0 or shutil.which("unshare") is None:
+        pytest.skip("needs root and unshare(1) for a private /dev/shm mount")
+    name = _name()
+    script = (f"mount -t tmpfs -o size=200M,huge=within_size tmpfs /dev/shm && "
+              f"exec {sys.executable} -c '{_WITHIN_SIZE.replace('NAME', name)}'")
+    out = subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c", script], env=CHILD_ENV,
+                         capture_output=True, text=True, timeout=120)
+    if out.returncode != 0 and "mount" in out.stderr and "ermission" in out.stderr:
+        pytest.skip(f"no private mount here: {out.stderr.strip()}")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["None", str(81_788_928 // 1024)]
+
+
 def test_without_huge_pages_or_when_the_aligned_mapping_fails_the_table_works_the_same(monkeypatch):
     from shared import qtable
 
     name = _name()
+    with SharedQTable.create(name, "r", shape=SMALL) as t:
+        assert t.collapse_error == "not mapped 2-MB aligned (smaller than one 2-MB page)" and t.huge_kb() == 0
     try:
         with SharedQTable.create(name, "r", huge_pages=False) as t:
             assert t.collapse_error == "not asked for (huge_pages=False)" and t.huge_kb() == 0
@@ -335,7 +365,7 @@ def test_without_huge_pages_or_when_the_aligned_mapping_fails_the_table_works_th
             t.flat[-1] = 1.0
         monkeypatch.setattr(qtable, "_libc_mmap", lambda: (lambda *a: 2**64 - 1))  # MAP_FAILED
         with SharedQTable.create(name, "r") as t:  # Python's own (unaligned) mapping is kept
-            assert not hasattr(t._shm, "_flock_base")
+            assert not hasattr(t._shm, "_flock_base") and t.collapse_error == "not mapped 2-MB aligned"
             a = SharedQTable.attach(name, "r")
             a.flat[-1] = 5.0
             assert t.flat[-1] == 5.0 and t.q[0, 0, 0, 0, 0, 0, 0] == 0.0
