@@ -346,8 +346,8 @@ def test_on_a_dev_shm_mounted_huge_within_size_a_new_table_is_in_2mb_pages_and_s
               f"exec {sys.executable} -c '{_WITHIN_SIZE.replace('NAME', name)}'")
     out = subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c", script], env=CHILD_ENV,
                          capture_output=True, text=True, timeout=120)
-    if out.returncode != 0 and "mount" in out.stderr and "ermission" in out.stderr:
-        pytest.skip(f"no private mount here: {out.stderr.strip()}")
+    if out.returncode != 0 and ("not permitted" in out.stderr or "ermission denied" in out.stderr):
+        pytest.skip(f"no private mount here (a container without CAP_SYS_ADMIN?): {out.stderr.strip()}")
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["None", str(81_788_928 // 1024)]
 
