@@ -52,6 +52,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--wait-nodes", default="",
                    help="Comma-separated roles that must be alive before the first episode (e.g. evaluator).")
     p.add_argument("--startup-timeout", type=float, default=60.0, help="Longest wait for --wait-* [s].")
+    p.add_argument("--rejoin-timeout", type=float, default=20.0,
+                   help="Lockstep with --wait-followers: when no follower is alive at an episode's start (all "
+                        "crashed or left), wait this long for one to come back, e.g. restarted, before flying on "
+                        "without followers [s].")
     p.add_argument("--table", default=None, help="Shared Q-table to record the episode counter in (optional).")
     p.add_argument("--create-table", action="store_true",
                    help="Create the shared Q-table --table (one node per terminal); the leader then owns it and "
@@ -100,8 +104,8 @@ def check_args(args: argparse.Namespace) -> None:
         bad("--deadline must be > 0")
     if not (args.max_rate >= 0 and math.isfinite(args.max_rate)):
         bad("--max-rate must be >= 0")
-    if args.wait_followers < 0 or not args.startup_timeout >= 0:
-        bad("--wait-followers and --startup-timeout must be >= 0")
+    if args.wait_followers < 0 or not args.startup_timeout >= 0 or not args.rejoin_timeout >= 0:
+        bad("--wait-followers, --startup-timeout and --rejoin-timeout must be >= 0")
     if args.eval_barrier < 0:
         bad("--eval-barrier must be >= 0")
     waitable = ("follower", "planner", "evaluator", "recorder")  # the roles that declare a liveliness token
@@ -273,7 +277,7 @@ class TickPump:
             complete = bool(waiting) and waiting <= self.acks.get(key, set())
         if complete:
             outcome = "complete"
-        elif not waiting and (self.followers or self.wait_followers == 0):
+        elif not waiting:  # (a follower that joins now starts at the next episode: no tick waits for it)
             outcome = "nobody"
         elif time.perf_counter() >= t_deadline:
             outcome = "late"
@@ -448,9 +452,33 @@ def run_from_args(args: argparse.Namespace) -> int:
     spinners = idler.start(args.keep_awake) if lockstep else []
     spun = 0  # the most spinners seen still spinning at the end of an episode
     t0, cpu0 = time.perf_counter(), time.process_time()
+    alone = False  # flying on without followers, after waiting for one in vain
+
+    def wait_for_a_follower(e: int) -> bool:
+        """Episode e would start with no follower alive, although --wait-followers asks for some:
+        wait for one (a restarted follower joins at an episode's first tick), at most
+        --rejoin-timeout s, saying so every 10 s. True if one came."""
+        t_stop, said = time.time() + args.rejoin_timeout, 0.0
+        while not followers and not node.stop.is_set() and time.time() < t_stop:
+            if time.time() - said >= 10.0:
+                print(f"[leader] no follower is alive: episode {e} waits for one (up to "
+                      f"{t_stop - time.time():.0f} s more)", file=sys.stderr, flush=True)
+                said = time.time()
+            handle(node.get(0.05))
+        return bool(followers)
+
     for e in range(first, args.episodes):
         if node.stop.is_set():
             break
+        if lockstep and args.wait_followers and e > first:
+            if followers:
+                alone = False
+            elif not alone and not wait_for_a_follower(e) and not node.stop.is_set():
+                alone = True
+                node.counters["episodes_alone_from"] = e
+                print(f"[leader] warning: no follower came back within --rejoin-timeout {args.rejoin_timeout:g} s;"
+                      f" flying on from episode {e} without followers (one that joins starts at the next episode)",
+                      file=sys.stderr, flush=True)
         # the barriers wait only for nodes that were alive when the awaited work began: a planner
         # or evaluator restarted meanwhile never saw its trigger and would never answer
         if args.plan_barrier and lockstep and e > first:

@@ -218,9 +218,12 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
     if summary.get("final_table"):
         say_text(as_json, f"final table: {summary['final_table']}")
     if not no_recorder:
-        files = summary.get("recordings") or [summary["recording"]]
-        say_text(as_json, f"recording: {files[0]}" + (f" (and, after the recorder's restarts, {', '.join(files[1:])})"
-                                                      if len(files) > 1 else ""))
+        files = summary.get("recordings") or []
+        if files:
+            say_text(as_json, f"recording: {files[0]}" + (
+                f" (and, after the recorder's restarts, {', '.join(files[1:])})" if len(files) > 1 else ""))
+        else:  # stopped before the recorder had opened its file
+            say_text(as_json, f"recording: none was made ({summary['recording']} was not written)")
     if as_json:
         emit_json(summary)
     for e in summary.get("errors", []):  # what it learned, or its summary, could not all be kept

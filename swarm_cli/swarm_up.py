@@ -131,6 +131,10 @@ def node_env(cfg: UpConfig, environ) -> dict[str, str]:
     return env
 
 
+NO_FOLLOWERS_GRACE = 3.0
+"""How long every follower may be gone, none to be restarted, before `swarm up` fails the run [s]."""
+
+
 def restart_due(procs: list[Proc], ended: bool, limit: int) -> tuple[bool | None, list[Proc], list[Proc]]:
     """What to restart now, as (leader, others, exhausted), from one poll of every node.
     ``leader``: None while the leader runs, True to restart it, False when its exit ends the run
@@ -514,6 +518,7 @@ def _watch(procs: list[Proc], cfg: UpConfig, say, env: dict[str, str], watched: 
     t_done: float | None = None
     last_gamma = None
     warned: set[str] = set()
+    t_no_followers: float | None = None  # since when every follower has been gone, none to be restarted
     ended = False  # the leader's 'done' went out: the run is over and nothing is restarted
     while True:
         lead_due, _, _ = restart_due(procs, ended, cfg.restart)
@@ -556,6 +561,18 @@ def _watch(procs: list[Proc], cfg: UpConfig, say, env: dict[str, str], watched: 
                 warned.add(p.name)
                 say(f"  warning: {p.name} was stopped by a signal (exit code {p.popen.returncode}) and left the run; "
                     "it is not restarted")
+        followers = [p for p in procs if p.role == "follower"]
+        if not (followers and all(p.popen.poll() is not None for p in followers)):
+            t_no_followers = None
+        elif t_no_followers is None:
+            t_no_followers = time.monotonic()
+        elif time.monotonic() - t_no_followers > NO_FOLLOWERS_GRACE:
+            # nobody is left to learn on line, and nobody will come back (the grace lets a 'done' that
+            # the followers heard before this launcher did arrive): the leader would fly on alone
+            codes = ", ".join(f"{p.name} exit code {p.popen.returncode}" for p in followers)
+            watched["failed"] = f"every follower has left the run ({codes}), and none is to be restarted"
+            say(f"  {watched['failed']}: stopping the swarm")
+            break
     # after the leader: the evaluator's last evaluation and the recorder's footer; the other
     # nodes end on the clock's 'done' (or, when faults may have lost it, once the leader is
     # gone), and are given a little while to do so before they are stopped
@@ -617,22 +634,26 @@ def _save_final(table, out: Path, run: str, cfg: UpConfig) -> Path:
 
 
 def _stop_all(procs: list[Proc], grace: float) -> None:
-    for p in procs:
-        if p.popen.poll() is None:
+    """SIGTERM every node still running, the recorder last: it records the others' last words
+    (their final link counts and 'stopped' status) before it writes its footer. Each wave is given
+    ``grace`` seconds, then SIGKILL."""
+    for wave in ([p for p in procs if p.role != "recorder"], [p for p in procs if p.role == "recorder"]):
+        for p in wave:
+            if p.popen.poll() is None:
+                try:
+                    os.killpg(p.popen.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        t_end = time.time() + grace
+        for p in wave:
             try:
-                os.killpg(p.popen.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-    t_end = time.time() + grace
-    for p in procs:
-        try:
-            p.popen.wait(timeout=max(0.1, t_end - time.time()))
-        except subprocess.TimeoutExpired:
-            try:
-                os.killpg(p.popen.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            p.popen.wait()
+                p.popen.wait(timeout=max(0.1, t_end - time.time()))
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(p.popen.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                p.popen.wait()
 
 
 def _last_json(log: Path) -> dict | None:

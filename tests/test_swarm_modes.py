@@ -220,7 +220,7 @@ def test_a_follower_started_with_another_episode_length_than_the_leaders_stops_a
     ep = f"tcp/127.0.0.1:{free_port()}"
     leader = _node("leader", "--run", run, "--zenoh-listen", ep, "--table", table, "--create-table", "--episodes", "3",
                    "--steps", "5", "--wait-followers", "1", "--startup-timeout", "60", "--node", "leader", "--deadline",
-                   "0.2")  # with its one follower gone, the leader waits out each tick
+                   "2", "--rejoin-timeout", "1")
     procs = [leader]
     try:
         time.sleep(1.0)
@@ -234,6 +234,11 @@ def test_a_follower_started_with_another_episode_length_than_the_leaders_stops_a
     assert follower.returncode == 1, fe[-2000:]
     assert "the leader flies 5 steps per episode; this follower was started with --steps 30" in fe
     assert leader.returncode == 0, le[-2000:]
+    # with its one follower gone, no tick waits out its deadline (each used to: 2 s a tick, 36 s in
+    # all), and the next episode waits --rejoin-timeout for a follower before it flies on without
+    summary = _last_json(lo)
+    assert summary["tick_timeouts"] <= 1 and summary["episodes"] == 3, summary
+    assert "no follower came back within --rejoin-timeout 1 s; flying on from episode 1 without followers" in le
     assert not Path(f"/dev/shm/{table}").exists() and procs_of(run) == []
 
 

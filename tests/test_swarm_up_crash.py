@@ -242,6 +242,44 @@ def test_swarm_up_stops_cleanly_on_repeated_signals(tmp_path):
     assert not list_segments(f"flocking-{run}") and not procs_of(run)
 
 
+def test_swarm_up_fails_when_every_follower_has_left_and_none_is_to_be_restarted(tmp_path):
+    """Both followers killed, no --restart: nothing is left to learn on line, and the leader, whose
+    ticks no longer wait for anyone, would fly on alone (its ticks used to wait out their deadline,
+    2 s each, for hours). swarm up says so, stops the swarm and exits 1; nothing is left behind."""
+    run = f"sfl{os.getpid()}"
+    up, lines = _up(run, tmp_path, "--episodes", "500")
+    _wait(lambda: max(_gammas_seen(lines), default=-1) >= 1, 120, "a Γ of episode 1 or later")
+    t_kill = time.time()
+    for node in ("follower-0", "follower-1"):
+        os.kill(pid_of(run, node), signal.SIGKILL)
+    out = _finish(up, 90)
+    took = time.time() - t_kill
+    assert up.returncode == 1, "".join(lines)[-3000:]
+    assert took < 30, f"swarm up took {took:.0f} s to end after its followers died"
+    s = json.loads(out.strip().splitlines()[-1])
+    assert s["failed"] == ("every follower has left the run (follower-0 exit code -9, follower-1 exit code -9), "
+                           "and none is to be restarted")
+    assert s["leader"]["episodes"] < 500 and s["leader"]["tick_timeouts"] <= 2
+    assert not list_segments(f"flocking-{run}") and not procs_of(run)
+
+
+def test_a_swarm_stopped_by_ctrl_c_records_every_nodes_last_report(tmp_path):
+    """On Ctrl-C the recorder is stopped last, once the others have gone: their final link counts
+    are in the recording (they used to be lost, every link then read as a killed process's)."""
+    run = f"sci{os.getpid()}"
+    up, lines = _up(run, tmp_path, "--episodes", "500", base=("--followers", "2", "--planner-agents", "0"))
+    _wait(lambda: max(_gammas_seen(lines), default=-1) >= 1, 120, "a Γ of episode 1 or later")
+    up.send_signal(signal.SIGINT)
+    _finish(up, 60)
+    assert up.returncode == 130, "".join(lines)[-3000:]
+    rec = analyze(tmp_path / run / f"{run}.mcap")
+    assert not rec["truncated"]
+    nodes = {r["node"] for r in rec["links"]}
+    assert {"leader", "follower-0", "follower-1", "evaluator"} <= nodes, nodes
+    assert [r for r in rec["links"] if not r["final"]] == []
+    assert not list_segments(f"flocking-{run}") and not procs_of(run)
+
+
 def test_the_nodes_of_a_killed_launcher_stop_and_leave_a_table_that_clean_removes(tmp_path):
     """SIGKILL of `swarm up` itself (nothing can stop its nodes then), just after its leader's
     (so that no 'done' ever comes): each node sees that its launcher is gone and stops as on
