@@ -505,8 +505,13 @@ def format_report(result: dict[str, Any]) -> str:
     if result["truncated"]:
         lines.append(f"TRUNCATED (no footer; read up to the last complete chunk): {result.get('error') or ''}".rstrip())
     for d in result.get("damaged") or []:
-        lines.append(f"DAMAGED: bytes {d['offset']}..{d['offset'] + d['bytes'] - 1} are unreadable ({d['error']}); "
-                     "skipped, with whatever messages they held; reading went on after them")
+        span = f"bytes {d['offset']}..{d['offset'] + d['bytes'] - 1}"
+        if d.get("trailing"):
+            lines.append(f"DAMAGED: {span} follow the recording's end (its footer and closing magic) and are not read: "
+                         "appended to the file, or left from a longer file it overwrote")
+        else:
+            lines.append(f"DAMAGED: {span} are unreadable ({d['error']}); skipped, with whatever messages they held; "
+                         "reading went on after them")
     cov = result.get("episodes")
     if cov:
         of = f" of the run's {cov['run_episodes']}" if cov["run_episodes"] is not None else ""
@@ -523,8 +528,8 @@ def format_report(result: dict[str, Any]) -> str:
             lines.append(f"ENDS EARLY: no 'done' of the clock; the recording stops in or after episode {cov['last']}, "
                          "before the run's end")
     for topic, bad in (result.get("invalid") or {}).items():
-        lines.append(f"INVALID: {bad['count']} messages of {topic} do not fit their schema and are left out "
-                     f"(the first: {bad['first']})")
+        lines.append(f"INVALID: {bad['count']} messages of {topic} are not JSON objects or do not fit their schema, "
+                     f"and are left out (the first: {bad['first']})")
     if result.get("orphans"):
         lines.append(f"ORPHANS: {result['orphans']} messages of channels whose definition was not read (in a "
                      "skipped or cut part of the file) are left out")

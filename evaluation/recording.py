@@ -47,10 +47,12 @@ class TopicData:
     """The channel's JSON Schema, parsed."""
     message_encoding: str = "json"
     undecodable: int = 0
-    """Messages whose payload was not JSON (not kept in ``messages``)."""
+    """Messages whose payload was not a JSON object (not kept in ``messages``; counted in
+    ``invalid`` as well)."""
     invalid: int = 0
-    """JSON messages that do not fit their channel's schema of this project (not kept in
-    ``messages``): a file written by another program, or damaged where no CRC looks."""
+    """Messages left out (not kept in ``messages``): not a JSON object, or JSON that does not fit
+    its channel's schema of this project (a file written by another program, or damaged where no
+    CRC looks)."""
     first_invalid: str | None = None
     """What was wrong with the first of them."""
 
@@ -213,8 +215,11 @@ def read_recording(path: str | Path) -> Recording:
                 # file, not one per message: half the memory a recording's messages take
                 msg = {intern(k): (intern(v) if type(v) is str and len(v) <= 64 else v) for k, v in msg.items()}
                 td.messages.append((record.log_time, msg))
-            else:  # not JSON, or JSON that is not an object: no message of this project
+            else:  # not JSON, or JSON that is not an object: no message of this project, left out and said so
                 td.undecodable += 1
+                td.invalid += 1
+                td.first_invalid = td.first_invalid or (
+                    "its payload is not JSON" if msg is None else f"its payload is JSON but not an object: {msg!r:.60}")
         elif isinstance(record, Footer):
             truncated = False  # the trailing magic is still checked by the reader
 
@@ -284,6 +289,9 @@ def _read_sequentially(f, size: int, complete: bool, take, skipped: list) -> tup
             for record in reader.records:
                 last_good = f.tell()
                 take(record)
+            if f.tell() < size:  # the closing magic read, and bytes after it: appended, or a file overwritten
+                skipped.append({"offset": f.tell(), "bytes": size - f.tell(), "trailing": True,
+                                "error": "bytes after the recording's end (its footer and closing magic), not read"})
             return None, False
         except Exception as exc:  # noqa: BLE001 - a cut, a bad CRC, a damaged chunk or record frame
             end = f.tell()

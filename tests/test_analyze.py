@@ -166,7 +166,28 @@ def test_a_message_that_does_not_fit_its_schema_is_counted_not_fatal(tmp_path):
     assert res["gamma"] == [GAMMA[0]]
     assert res["invalid"] == {K.gamma: {"count": 1, "first": res["invalid"][K.gamma]["first"]}}
     assert "sigma" in res["invalid"][K.gamma]["first"]
-    assert f"INVALID: 1 messages of {K.gamma} do not fit their schema" in format_report(res)
+    assert f"INVALID: 1 messages of {K.gamma} are not JSON objects or do not fit their schema" in format_report(res)
+
+
+def test_messages_that_are_not_json_are_counted_and_said_not_dropped_silently(tmp_path):
+    """Payloads that are not JSON, or JSON but not an object, on a channel of this project: left
+    out, counted in `invalid` and reported (they used to vanish without a word)."""
+    from mcap.writer import Writer
+
+    path = tmp_path / "mixed.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("gamma", "jsonschema", json.dumps(SCHEMAS["gamma"]).encode())
+        cid = w.register_channel(K.gamma, "json", sid)
+        good = encode("gamma", RUN, node="evaluator", **GAMMA[0])
+        for i, data in enumerate((good, b"\x00garbage", b"[1, 2]", b"\x00garbage")):
+            w.add_message(cid, log_time=T0 + i, data=data, publish_time=T0 + i)
+        w.finish()
+    res = analyze(path)
+    assert res["gamma"] == [GAMMA[0]] and res["messages"] == 1
+    assert res["invalid"] == {K.gamma: {"count": 3, "first": "its payload is not JSON"}}
+    assert f"INVALID: 3 messages of {K.gamma} are not JSON objects" in format_report(res)
 
 def test_the_files_of_a_restarted_recorder_are_analysed_as_one_recording(tmp_path):
     """RUN.mcap (the recorder killed inside episode 2: its end lost) and RUN.1.mcap (its

@@ -202,3 +202,20 @@ def test_a_damaged_summary_is_caught_by_its_crc_and_the_file_read_record_by_reco
     assert set(rec.topics) == set(full.topics) and rec.message_count == full.message_count
     assert any("fails its check (CRC)" in d["error"] for d in rec.skipped)
     assert "DAMAGED" in format_report(analyze(rec))
+
+
+def test_bytes_after_a_complete_recordings_end_are_said_and_cost_nothing(tmp_path):
+    """Junk appended after the footer and the closing magic (the file then no longer ends with the
+    magic, so it is read record by record): every message is read, and the report says that bytes
+    follow the end (it used to read exactly like the clean file, without a word)."""
+    path = small_chunks(tmp_path)
+    clean = analyze(path)
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(path.read_bytes() + bytes(range(256)) * 20)
+    res = analyze(junk)
+    assert res["messages"] == clean["messages"] and res["gamma"] == clean["gamma"] and not res["truncated"]
+    size = path.stat().st_size
+    assert [(d["offset"], d["bytes"], d.get("trailing")) for d in res["damaged"]] == [(size, 5120, True)]
+    assert (f"DAMAGED: bytes {size}..{size + 5119} follow the recording's end (its footer and closing magic) and "
+            "are not read") in format_report(res)
+    assert not clean["damaged"]
