@@ -23,6 +23,9 @@ import numpy as np
 
 from swarm.params import seed_arg
 
+OUTPUTS = ("equivalence.json", "equivalence_tests.md", "equivalence_curves.png")
+"""What a comparison writes into --out (beside the swarm's run folder)."""
+
 
 def main(argv: list[str] | None = None) -> int:
     head, body = __doc__.split("\n\n")[:2]
@@ -34,10 +37,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=seed_arg, default=0, help="Seed of both runs.")
     ap.add_argument("--out", type=Path, default=Path("results/equivalence"),
                     help="Folder for the curves (PNG), the tables and the runs.")
-    ap.add_argument("--concurrent", dest="plan_barrier", action="store_false",
+    ap.add_argument("--concurrent", action="store_true",
                     help="Let the swarm's planner run concurrently (it may skip episodes) instead of in "
-                         "Algorithm 2's order.")
+                         "Algorithm 2's order (each episode planned before the next starts).")
+    ap.add_argument("--force", action="store_true", help="Replace the results of an earlier comparison in --out.")
     a = ap.parse_args(argv)
+    a.plan_barrier = not a.concurrent
+    if a.episodes < 1 or a.planner_agents < 0 or a.followers < 1:
+        ap.error("--episodes and --followers must be >= 1, --planner-agents >= 0")
+    if a.out.exists() and not a.out.is_dir():
+        ap.error(f"--out {a.out} is a file, not a folder")
+    earlier = [a.out / n for n in OUTPUTS if (a.out / n).exists()]
+    if earlier and not a.force:
+        ap.error(f"{a.out} holds the results of an earlier comparison ({', '.join(p.name for p in earlier)}): "
+                 "give another --out, or --force to replace them")
     a.out.mkdir(parents=True, exist_ok=True)
 
     from evaluation import plots

@@ -430,3 +430,27 @@ def test_swarm_up_says_what_it_could_not_keep_however_the_run_ended(monkeypatch,
     monkeypatch.setattr(up_mod, "launch", lambda cfg, say: summary)
     r = CliRunner().invoke(main, ["up", "--episodes", "1", "--out", str(tmp_path)])
     assert r.exit_code == code and "swarm up: cannot save the final table to x (disk full)" in r.output, r.output
+
+
+def test_the_equivalence_comparison_checks_its_arguments_and_never_replaces_results_without_force(tmp_path):
+    """`python -m evaluation.equivalence` used to overwrite an earlier comparison's results, and
+    to find a bad value only after its in-process run; its --help said --concurrent was on."""
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "evaluation.equivalence", *args], capture_output=True,
+                              text=True, timeout=120)
+
+    out = tmp_path / "eq"
+    out.mkdir()
+    (out / "equivalence.json").write_text("{}")
+    p = run("--out", str(out))
+    assert p.returncode == 2 and "holds the results of an earlier comparison (equivalence.json)" in p.stderr
+    assert (out / "equivalence.json").read_text() == "{}" and sorted(x.name for x in out.iterdir()) == [
+        "equivalence.json"]
+    (tmp_path / "f").write_text("x")
+    for args, words in ((["--out", str(tmp_path / "f")], "is a file, not a folder"),
+                        (["--episodes", "0", "--out", str(tmp_path / "new")], "--episodes and --followers must be")):
+        p = run(*args)
+        assert p.returncode == 2 and words in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert not (tmp_path / "new").exists()
+    h = run("--help").stdout
+    assert "Algorithm 2's order (each episode planned before the next starts). (default: False)" in " ".join(h.split())
