@@ -69,6 +69,9 @@ def run_from_args(args: argparse.Namespace) -> int:
         point = {"episode": episode, "gamma_ave": float(g.mean()), "sigma": float(g.std(ddof=1)), "n": int(g.size)}
         curve.append(point)
         node.put(node.keys.gamma, "gamma", node=node.name, **point)
+        # the learning curve as it grows, for a node run in a terminal of its own (`swarm up` logs it)
+        print(f"[{node.name}] episode {episode}: Γ_Ave {point['gamma_ave']:.3f} (σ {point['sigma']:.3f})",
+              file=sys.stderr, flush=True)
         node.counters["evaluations"] += 1
         node.status("running")
         return g

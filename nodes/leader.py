@@ -547,6 +547,11 @@ def run_from_args(args: argparse.Namespace) -> int:
             node.counters["tick_timeouts"] = timeouts
             if (e + 1) % args.checkpoint_every == 0 or e + 1 == args.episodes:
                 checkpoint()
+            if (e + 1) % max(1, args.episodes // 20) == 0 or e + 1 == args.episodes:
+                # progress for a node run in a terminal of its own (`swarm up` logs it), about 20 lines a run
+                rate = f", {ticks / (time.perf_counter() - t0):.0f} ticks/s" if lockstep else ""
+                print(f"[leader] episode {e + 1}/{args.episodes} flown, {len(followers)} followers alive{rate}",
+                      file=sys.stderr, flush=True)
             node.status("running")
             continue
         break  # stopped in the middle of an episode

@@ -63,6 +63,8 @@ def test_the_final_table_is_flown_once_the_planner_has_left():
         assert got[1]["gamma_ave"] == float(g.mean()) and got[0]["gamma_ave"] != got[1]["gamma_ave"]
         summary = json.loads(out.strip().splitlines()[-1])
         assert summary["settled"] is True and summary["curve"][-1]["episode"] == 1
+        # its terminal shows the curve as it grows
+        assert f"[ev] episode 1: Γ_Ave {got[1]['gamma_ave']:.3f} (σ {got[1]['sigma']:.3f})" in err.splitlines()
     finally:
         if proc.poll() is None:
             proc.kill()
