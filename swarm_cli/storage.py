@@ -163,8 +163,16 @@ def _reading(path: Path):
         z.close()
 
 
+CHECKPOINT_KEYS = {"q", "run_id", "episode", "shape", "version"}
+"""What a leader's checkpoint holds (shared/checkpoint.py): read as a policy file of kind 'checkpoint'."""
+
+
 def _meta(z, path: Path) -> dict[str, Any]:
     if "meta" not in z.files:
+        if CHECKPOINT_KEYS <= set(z.files):  # `swarm node leader --checkpoint`: its table and where it was
+            run, episode = str(z["run_id"]), int(z["episode"])
+            return {"format": FORMAT, "version": VERSION, "kind": "checkpoint", "name": f"checkpoint[{run}]",
+                    "run": run, "episode": episode}
         raise PolicyFileError(f"{path} has no metadata; not a policy file")
     meta = json.loads(str(z["meta"]))
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:

@@ -234,3 +234,19 @@ def test_a_writer_killed_mid_write_leaves_a_file_that_the_next_write_removes(tmp
     assert not left.exists() and all(k.exists() for k in kept)
     assert load_checkpoint(path).episode == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["q.npz", *(k.name for k in kept)])
+
+
+def test_a_leaders_checkpoint_is_read_as_a_policy_file(tmp_path):
+    """A run flown one node per terminal keeps its table as the leader's --checkpoint: `swarm
+    evaluate`, `compare` and `train --init` read it (it used to be "no metadata; not a policy file")."""
+    from swarm.grid import Q_SHAPE
+    from swarm.policy import greedy
+    from swarm_cli.storage import load_policies, load_q
+
+    q = np.random.default_rng(5).random(Q_SHAPE, dtype=np.float32)
+    path = write_checkpoint(tmp_path / "ck.npz", q, "r7", 12)
+    got, meta = load_q(path)
+    assert np.array_equal(got, q)
+    assert (meta["kind"], meta["run"], meta["episode"], meta["name"]) == ("checkpoint", "r7", 12, "checkpoint[r7]")
+    (pol,) = load_policies(str(path))
+    assert np.array_equal(pol.actions, greedy(q)) and pol.name == "checkpoint[r7]"
