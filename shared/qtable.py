@@ -32,7 +32,7 @@ offset  size   type        field
 ======  =====  ==========  ===============================================================
 
 A segment of 2 MiB or more is made a whole number of 2 MiB long (the 80-MB table's, 80,373,856
-bytes, becomes 81,788,928), so that the kernel can map it in 2-MB pages (below, "Huge pages");
+bytes, becomes 81,788,928), so that the kernel can map all of it in 2-MB pages (below, "Huge pages");
 readers take the table's size from the shape, never from the segment's.
 
 The creator writes every field and the magic last, so a half-initialised segment is rejected
@@ -511,7 +511,7 @@ class SharedQTable:
             if not np.isfinite(init_arr).all():
                 raise ValueError("init must be finite")
         size = DATA_OFFSET + 4 * math.prod(shape)
-        if huge_pages and size >= HUGE_PAGE:  # the kernel aligns a mapping to 2 MB only if its length is
+        if huge_pages and size >= HUGE_PAGE:  # whole 2-MB pages: a partial last one could not be collapsed
             size = -(-size // HUGE_PAGE) * HUGE_PAGE
         try:
             shm = _open_shm(name, create=True, size=size)
