@@ -22,6 +22,8 @@ from swarm.episode_ref import (
 from swarm.grid import wrap_angle
 from swarm.params import Model, RollLoop
 from swarm.trainer import (
+    PLANNER,
+    PLANNER_LEADER,
     InternalModel,
     LearnerConfig,
     Trainer,
@@ -160,6 +162,31 @@ def test_planner_with_perfect_model_equals_environment(det_trainer):
                              t.eta0, t.g)
             np.testing.assert_allclose(got[:3], env, rtol=0, atol=1e-6)
             assert got[3] == p + a - 1
+
+
+def test_the_planners_followers_fly_the_environments_transitions_with_a_perfect_model(det_trainer):
+    """The planner's own kernel (follower_episodes on the learned model, whose step is inlined, not
+    model_step): in the deterministic world, every recorded step through a learned sub-model is
+    the environment's step from the same state."""
+    tr = det_trainer
+    im, t = tr.model_f, tr.table
+    lead = tr._fly_leader(PLANNER_LEADER, use_model=True)
+    n = 40
+    record = np.full((n, tr.cfg.steps, 9), np.nan)
+    tr._fly_followers(PLANNER, lead, 0, n, True, record)
+    checked = 0
+    for x, y, psi, p, a, x2, y2, psi2, _ in record.reshape(-1, 9):
+        if np.isnan(x):
+            continue
+        p, a = int(p), int(a)
+        if im.counts[p, a, sector_of(psi)] == 0:  # an unlearned sub-model: the planner stands still
+            assert (x2, y2, psi2) == (x, y, psi)
+            continue
+        env = table_step(x, y, psi, DET.speed_mean, 0.0, 0.0, 0.0, p, a, 0, t.disp, t.t_end, t.s0, t.inv_ds,
+                         t.eta0, t.g)
+        np.testing.assert_allclose((x2, y2, psi2), env, rtol=0, atol=1e-6)
+        checked += 1
+    assert checked >= 200
 
 
 @pytest.mark.parametrize("kind", ["mean", "samples"])
