@@ -507,8 +507,8 @@ def format_report(result: dict[str, Any]) -> str:
     for d in result.get("damaged") or []:
         span = f"bytes {d['offset']}..{d['offset'] + d['bytes'] - 1}"
         if d.get("trailing"):
-            lines.append(f"DAMAGED: {span} follow the recording's end (its footer and closing magic) and are not read: "
-                         "appended to the file, or left from a longer file it overwrote")
+            lines.append(f"DAMAGED: {span} follow the recording's end (its footer and closing magic) and are not read "
+                         "(appended to the file)")
         else:
             lines.append(f"DAMAGED: {span} are unreadable ({d['error']}); skipped, with whatever messages they held; "
                          "reading went on after them")

@@ -289,7 +289,7 @@ def _read_sequentially(f, size: int, complete: bool, take, skipped: list) -> tup
             for record in reader.records:
                 last_good = f.tell()
                 take(record)
-            if f.tell() < size:  # the closing magic read, and bytes after it: appended, or a file overwritten
+            if f.tell() < size:  # the closing magic read, and bytes after it: appended to the file
                 skipped.append({"offset": f.tell(), "bytes": size - f.tell(), "trailing": True,
                                 "error": "bytes after the recording's end (its footer and closing magic), not read"})
             return None, False

@@ -168,6 +168,13 @@ def stop_status() -> int | None:
     return 128 + STOPPED_BY[0] if STOPPED_BY else None
 
 
+Inbox = queue.Queue
+"""The nodes' inbox. Not ``queue.SimpleQueue``: in CPython 3.11 its ``get(timeout=t)`` waits for
+ever once ``t`` has run out between its start and its second look at the lock (a timeout of a few
+µs, a thread descheduled for longer than ``t``, or a signal during the wait), and then even
+SIGTERM's handler returns into that wait: a leader under ``--max-rate`` hung so for good.
+``queue.Queue``'s wait checks the time left, and Python's lock waits handle signals."""
+
 class Node:
     """A node's session, token, status and validated subscriptions."""
 
@@ -192,7 +199,7 @@ class Node:
         self.stop = threading.Event()
         self.error: BaseException | None = None
         """The exception that stopped a :meth:`subscribe` handler, if any."""
-        self.inbox: queue.SimpleQueue = queue.SimpleQueue()  # get() with a timeout in C, no Python-level Condition
+        self.inbox: queue.Queue = Inbox()
         self._subs: list = []
         self._pubs: dict[str, Any] = {}
         self._status_pub = self.session.declare_publisher(self.keys.status(self.name), **PUB_QOS)

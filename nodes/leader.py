@@ -453,6 +453,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     spun = 0  # the most spinners seen still spinning at the end of an episode
     t0, cpu0 = time.perf_counter(), time.process_time()
     alone = False  # flying on without followers, after waiting for one in vain
+    alone_from: int | None = None  # the first episode flown so
 
     def wait_for_a_follower(e: int) -> bool:
         """Episode e would start with no follower alive, although --wait-followers asks for some:
@@ -475,7 +476,7 @@ def run_from_args(args: argparse.Namespace) -> int:
                 alone = False
             elif not alone and not wait_for_a_follower(e) and not node.stop.is_set():
                 alone = True
-                node.counters["episodes_alone_from"] = e
+                alone_from = e if alone_from is None else alone_from
                 print(f"[leader] warning: no follower came back within --rejoin-timeout {args.rejoin_timeout:g} s;"
                       f" flying on from episode {e} without followers (one that joins starts at the next episode)",
                       file=sys.stderr, flush=True)
@@ -583,5 +584,7 @@ def run_from_args(args: argparse.Namespace) -> int:
                 "cpu_seconds": cpu, "keep_awake": spun,
                 "first_episode": first, "table": how, "stopped": stopped, "startup_missing": startup_missing,
                 "checkpoints": int(node.counters["checkpoints"]),
-                "checkpoint_failed": int(node.counters["checkpoint_failed"])})
+                "checkpoint_failed": int(node.counters["checkpoint_failed"]),
+                # the episode from which it flew on without followers (--rejoin-timeout ran out), if any
+                "episodes_alone_from": alone_from})
     return 0

@@ -163,13 +163,20 @@ def _reading(path: Path):
         z.close()
 
 
-CHECKPOINT_KEYS = {"q", "run_id", "episode", "shape", "version"}
-"""What a leader's checkpoint holds (shared/checkpoint.py): read as a policy file of kind 'checkpoint'."""
+CHECKPOINT_KEYS = {"q", "run_id", "episode", "shape"}
+"""What a leader's checkpoint holds (shared/checkpoint.py, as ``load_checkpoint`` requires it; its
+``version`` may be absent): read as a policy file of kind 'checkpoint'."""
 
 
 def _meta(z, path: Path) -> dict[str, Any]:
     if "meta" not in z.files:
         if CHECKPOINT_KEYS <= set(z.files):  # `swarm node leader --checkpoint`: its table and where it was
+            from shared.qtable import LAYOUT_VERSION
+
+            layout = int(z["version"]) if "version" in z.files else LAYOUT_VERSION
+            if layout != LAYOUT_VERSION:
+                raise PolicyFileError(f"{path} is a checkpoint of layout version {layout}; this program reads "
+                                      f"version {LAYOUT_VERSION}")
             run, episode = str(z["run_id"]), int(z["episode"])
             return {"format": FORMAT, "version": VERSION, "kind": "checkpoint", "name": f"checkpoint[{run}]",
                     "run": run, "episode": episode}

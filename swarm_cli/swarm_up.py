@@ -418,12 +418,17 @@ def _write_atomic(path: Path, text: str) -> None:
 def run_warnings(cfg: UpConfig, node_summaries: dict[str, dict | None]) -> list[str]:
     """What a finished run should be told about, from its nodes' summaries: a planner that made no
     pass (without --plan-barrier it plans only the episodes whose end it hears, so one that came
-    up late in a short run may plan none, and the run learned as Q-flocking)."""
+    up late in a short run may plan none, and the run learned as Q-flocking), and a leader that
+    flew on without followers."""
     out = []
     pl = node_summaries.get("planner")
     if cfg.planner and pl is not None and not pl.get("passes"):
         out.append("the planner made no planning pass: this run learned as Q-flocking (it came up too late, or "
                    "heard no episode's end; --plan-barrier makes every episode wait for its pass)")
+    ld = node_summaries.get("leader")
+    if ld is not None and ld.get("episodes_alone_from") is not None:
+        out.append(f"the leader flew on without followers from episode {ld['episodes_alone_from']} (none came back "
+                   "within its --rejoin-timeout): those episodes taught nothing on line")
     return out
 
 

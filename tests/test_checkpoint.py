@@ -250,3 +250,13 @@ def test_a_leaders_checkpoint_is_read_as_a_policy_file(tmp_path):
     assert (meta["kind"], meta["run"], meta["episode"], meta["name"]) == ("checkpoint", "r7", 12, "checkpoint[r7]")
     (pol,) = load_policies(str(path))
     assert np.array_equal(pol.actions, greedy(q)) and pol.name == "checkpoint[r7]"
+    # as load_checkpoint reads them: without a layout version (version 1), and never another version
+    from swarm_cli.storage import PolicyFileError
+
+    np.savez(tmp_path / "nov.npz", q=q, run_id=np.array("r7"), episode=np.array(3, np.uint64),
+             shape=np.array(q.shape))
+    assert load_q(tmp_path / "nov.npz")[1]["episode"] == 3
+    np.savez(tmp_path / "v9.npz", q=q, run_id=np.array("r7"), episode=np.array(3, np.uint64),
+             shape=np.array(q.shape), version=np.array(9, np.uint32))
+    with pytest.raises(PolicyFileError, match="layout version 9"):
+        load_q(tmp_path / "v9.npz")

@@ -167,3 +167,7 @@ def test_swarm_up_warns_of_a_planner_that_made_no_pass():
     assert run_warnings(cfg, {"planner": {"passes": 4}}) == []
     assert run_warnings(UpConfig(planner_agents=0, planner=False), {"planner": {"passes": 0}}) == []
     assert run_warnings(cfg, {"planner": None}) == []
+    # a leader that flew on without followers (--rejoin-timeout ran out) is said too
+    (w,) = run_warnings(cfg, {"planner": {"passes": 4}, "leader": {"episodes_alone_from": 37}})
+    assert w.startswith("the leader flew on without followers from episode 37")
+    assert run_warnings(cfg, {"planner": {"passes": 4}, "leader": {"episodes_alone_from": None}}) == []

@@ -237,7 +237,7 @@ def test_a_follower_started_with_another_episode_length_than_the_leaders_stops_a
     # with its one follower gone, no tick waits out its deadline (each used to: 2 s a tick, 36 s in
     # all), and the next episode waits --rejoin-timeout for a follower before it flies on without
     summary = _last_json(lo)
-    assert summary["tick_timeouts"] <= 1 and summary["episodes"] == 3, summary
+    assert summary["tick_timeouts"] <= 1 and summary["episodes"] == 3 and summary["episodes_alone_from"] == 1, summary
     assert "no follower came back within --rejoin-timeout 1 s; flying on from episode 1 without followers" in le
     assert "[leader] episode 3/3 flown, 0 followers alive" in le  # its terminal shows the progress
     assert not Path(f"/dev/shm/{table}").exists() and procs_of(run) == []

@@ -7,6 +7,7 @@ import queue
 import threading
 import time
 
+from nodes.common import Inbox
 from nodes.leader import TickPump
 
 STEPS = 6
@@ -14,7 +15,7 @@ STEPS = 6
 
 class _Node:
     def __init__(self):
-        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.inbox: queue.Queue = Inbox()
         self.stop = threading.Event()
 
     def get(self, timeout):
@@ -137,3 +138,33 @@ def test_other_inbox_items_are_handled_and_a_stop_ends_the_episode_early():
     assert not sw.pump.fly(0, set(sw.followers), handle=handled.append)
     assert handled == [("gamma", {"episode": 0}, "")] and sw.published == [(0, 0)]
     assert not sw.pump.active
+
+
+_TINY_TIMEOUTS = """
+import queue
+from nodes.common import Inbox
+q = Inbox()
+for _ in range(20_000):  # as the max-rate leader's: a message, taken, then a wait of a few µs
+    q.put(1)
+    q.get()
+    try:
+        q.get(timeout=1e-6)
+    except queue.Empty:
+        pass
+print("no hang")
+"""
+
+
+def test_the_inbox_never_hangs_on_a_timeout_that_runs_out_at_once():
+    """CPython 3.11's SimpleQueue.get(timeout=1e-6) waits for ever here within a few iterations
+    (its lock is free after a put and a get; it takes it, then its second look finds a negative
+    time left, which means no limit): a leader under --max-rate hung so, SIGTERM and all. The
+    nodes' inbox must return (20,000 rounds take about 2 s)."""
+    import subprocess
+    import sys
+
+    try:
+        out = subprocess.run([sys.executable, "-c", _TINY_TIMEOUTS], capture_output=True, text=True, timeout=60)
+    except subprocess.TimeoutExpired:
+        raise AssertionError("the inbox's get(timeout=1e-6) hung") from None
+    assert out.returncode == 0 and out.stdout.strip() == "no hang", out.stderr
