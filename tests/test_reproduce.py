@@ -45,8 +45,11 @@ def test_a_rerun_reuses_finished_runs_and_exp2_exp3_follow(out):
     assert r.returncode == 0 and r.stderr.count("reusing") == 9
     r = _swarm("reproduce", "exp2", "--quick", "--episodes", "2", "--out", str(d), "--json")
     assert r.returncode == 0, r.stderr[-3000:]
-    assert {f"table_{n}.md" for n in ("4_7", "4_8", "4_9", "4_10", "4_11")} <= {
+    assert {f"table_{n}.{x}" for n in ("4_7", "4_8", "4_9", "4_10", "4_11") for x in ("md", "csv")} <= {
         p.name for p in (d / "exp2" / "tables").iterdir()}
+    figs = {p.name for p in (d / "exp2" / "figures").iterdir()}
+    for n in ("4_14", "4_15", "4_16", "4_17", "4_18", "4_19", "4_20", "4_23", "4_24"):  # Experiment II's figures
+        assert any(x.startswith(f"fig{n}_") and (d / "exp2" / "figures" / x).stat().st_size > 0 for x in figs), n
     r = _swarm("reproduce", "exp3", "--quick", "--episodes", "3", "--out", str(d), "--json")
     assert r.returncode == 0, r.stderr[-3000:]
     summary = json.loads(r.stdout.strip().splitlines()[-1])
