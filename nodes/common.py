@@ -175,6 +175,7 @@ ever once ``t`` has run out between its start and its second look at the lock (a
 SIGTERM's handler returns into that wait: a leader under ``--max-rate`` hung so for good.
 ``queue.Queue``'s wait checks the time left, and Python's lock waits handle signals."""
 
+
 class Node:
     """A node's session, token, status and validated subscriptions."""
 

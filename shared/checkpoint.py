@@ -4,7 +4,7 @@ An uncompressed ``.npz`` (``np.savez``, no pickled objects): ``q`` (the table), 
 scalar), ``episode`` (u64 scalar), ``shape`` (i64), ``version`` (u32 scalar). It is written to a
 temporary file in the destination directory, fsynced, ``os.replace``d over the destination, and
 the directory fsynced: a reader sees either the old checkpoint or the new one, never a partial
-file. The temporary file is ``.NAME.PID.XXXXXX.tmp``; a writer killed mid-write leaves it behind,
+file. The temporary file is ``.NAME.PID.XXXXXXXX.tmp``; a writer killed mid-write leaves it behind,
 and the next write of the same checkpoint removes it once that PID is dead. With writers active
 the snapshot is not a single point in time (cells are copied while they are updated), which
 Hogwild tolerates.
@@ -53,7 +53,7 @@ def _fsync_dir(d: Path) -> None:
 
 def _remove_dead_writers_files(path: Path) -> list[Path]:
     """Remove the temporary files that writers of ``path`` killed mid-write left behind (80 MB each
-    for the swarm's table): ``.NAME.PID.XXXXXX.tmp`` whose PID is no longer alive. Returns them."""
+    for the swarm's table): ``.NAME.PID.XXXXXXXX.tmp`` whose PID is no longer alive. Returns them."""
     from .qtable import _pid_alive
 
     gone = []
