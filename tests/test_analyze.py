@@ -146,23 +146,28 @@ def test_rates_are_intervals_per_second_and_nodes_are_who_sent(tmp_path):
     assert res["node_rates"]["evaluator-77"] == pytest.approx(1.0)
     assert "leader-4242 13 (4.0 Hz)" in format_report(res)
 
-def test_a_message_that_does_not_fit_its_schema_is_counted_not_fatal(tmp_path):
-    """A file written by another program (here: the mcap library directly) with one Γ message
-    lacking its σ: the analysis leaves it out and says so, instead of stopping at a KeyError."""
+def _foreign_gamma_file(path, payloads: list[bytes]):
+    """A recording written by the mcap library directly (another program): one Γ channel with
+    this project's schema, holding ``payloads`` as they are."""
     from mcap.writer import Writer
 
-    path = tmp_path / "foreign.mcap"
     with open(path, "wb") as f:
         w = Writer(f)
         w.start()
         sid = w.register_schema("gamma", "jsonschema", json.dumps(SCHEMAS["gamma"]).encode())
         cid = w.register_channel(K.gamma, "json", sid)
-        good = json.loads(encode("gamma", RUN, node="evaluator", **GAMMA[0]))
-        bad = {k: v for k, v in good.items() if k != "sigma"}
-        for i, m in enumerate((good, bad)):
-            w.add_message(cid, log_time=T0 + i, data=json.dumps(m).encode(), publish_time=T0 + i)
+        for i, data in enumerate(payloads):
+            w.add_message(cid, log_time=T0 + i, data=data, publish_time=T0 + i)
         w.finish()
-    res = analyze(path)
+    return path
+
+
+def test_a_message_that_does_not_fit_its_schema_is_counted_not_fatal(tmp_path):
+    """A file written by another program (here: the mcap library directly) with one Γ message
+    lacking its σ: the analysis leaves it out and says so, instead of stopping at a KeyError."""
+    good = json.loads(encode("gamma", RUN, node="evaluator", **GAMMA[0]))
+    bad = {k: v for k, v in good.items() if k != "sigma"}
+    res = analyze(_foreign_gamma_file(tmp_path / "foreign.mcap", [json.dumps(m).encode() for m in (good, bad)]))
     assert res["gamma"] == [GAMMA[0]]
     assert res["invalid"] == {K.gamma: {"count": 1, "first": res["invalid"][K.gamma]["first"]}}
     assert "sigma" in res["invalid"][K.gamma]["first"]
@@ -172,19 +177,8 @@ def test_a_message_that_does_not_fit_its_schema_is_counted_not_fatal(tmp_path):
 def test_messages_that_are_not_json_are_counted_and_said_not_dropped_silently(tmp_path):
     """Payloads that are not JSON, or JSON but not an object, on a channel of this project: left
     out, counted in `invalid` and reported (they used to vanish without a word)."""
-    from mcap.writer import Writer
-
-    path = tmp_path / "mixed.mcap"
-    with open(path, "wb") as f:
-        w = Writer(f)
-        w.start()
-        sid = w.register_schema("gamma", "jsonschema", json.dumps(SCHEMAS["gamma"]).encode())
-        cid = w.register_channel(K.gamma, "json", sid)
-        good = encode("gamma", RUN, node="evaluator", **GAMMA[0])
-        for i, data in enumerate((good, b"\x00garbage", b"[1, 2]", b"\x00garbage")):
-            w.add_message(cid, log_time=T0 + i, data=data, publish_time=T0 + i)
-        w.finish()
-    res = analyze(path)
+    good = encode("gamma", RUN, node="evaluator", **GAMMA[0])
+    res = analyze(_foreign_gamma_file(tmp_path / "mixed.mcap", [good, b"\x00garbage", b"[1, 2]", b"\x00garbage"]))
     assert res["gamma"] == [GAMMA[0]] and res["messages"] == 1
     assert res["invalid"] == {K.gamma: {"count": 3, "first": "its payload is not JSON"}}
     assert f"INVALID: 3 messages of {K.gamma} are not JSON objects" in format_report(res)

@@ -523,17 +523,24 @@ def test_segment_survives_creator_crash_and_clean_stale_removes_it():
         _remove(dead, live)
 
 
+def _crashed_creators_segment(name: str) -> list[dict]:
+    """A segment ``name`` whose creator (a child) crashed, once that child's resource tracker is
+    gone too; returns the stale listing of it."""
+    p = _child(CREATE_AND_CRASH, name, check=False)
+    assert p.returncode == 3, p.stderr
+    _wait_gone(_tracker_pid(p.stdout))
+    before = list_segments(prefix=name)
+    assert [s["name"] for s in before] == [name] and not before[0]["creator_alive"]
+    return before
+
+
 def test_clean_keeps_a_segment_mapped_between_its_listing_and_its_removal():
     """`swarm clean` lists, then removes: a stale table adopted or mapped in between (a leader
     resumed meanwhile) is looked at again just before it goes, and kept (it used to be removed
     from the stale listing, under the new owner's feet)."""
     dead = _name() + "-race"
     try:
-        p = _child(CREATE_AND_CRASH, dead, check=False)
-        assert p.returncode == 3, p.stderr
-        _wait_gone(_tracker_pid(p.stdout))
-        before = list_segments(prefix=dead)
-        assert [s["name"] for s in before] == [dead] and not before[0]["creator_alive"]
+        before = _crashed_creators_segment(dead)
         with SharedQTable.attach(dead, run_id="crashed", shape=SMALL, writer=False):  # mapped after the listing
             assert clean_stale(prefix=dead, segments=before) == [] and _exists(dead)
         assert clean_stale(prefix=dead, segments=before) == [dead] and not _exists(dead)  # unmapped again: stale
@@ -550,10 +557,7 @@ def test_clean_and_an_attach_at_the_same_instant_never_leave_a_node_on_a_removed
 
     dead = _name() + "-lock"
     try:
-        p = _child(CREATE_AND_CRASH, dead, check=False)
-        assert p.returncode == 3, p.stderr
-        _wait_gone(_tracker_pid(p.stdout))
-        before = list_segments(prefix=dead)
+        before = _crashed_creators_segment(dead)
         # an attach holding the lock (between its mapping and its check): clean keeps the segment
         fd = os.open(SHM_DIR / dead, os.O_RDONLY)
         try:
