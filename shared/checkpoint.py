@@ -12,6 +12,7 @@ Hogwild tolerates.
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import os
 import re
@@ -62,11 +63,9 @@ def _remove_dead_writers_files(path: Path) -> list[Path]:
     for tmp in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
         m = ours.fullmatch(tmp.name)
         if m and int(m.group(1)) != os.getpid() and not _pid_alive(int(m.group(1))):
-            try:
+            with contextlib.suppress(OSError):  # removed meanwhile by another writer, or not ours to remove
                 tmp.unlink()
                 gone.append(tmp)
-            except OSError:
-                pass
     return gone
 
 
