@@ -87,7 +87,7 @@ the TLB). The page cache then holds the table in 2-MB pages, and every process t
 later gets them as well. It is best effort: where the kernel refuses (older kernels,
 ``shmem_enabled`` set to ``deny``, no free 2-MB blocks) the table stays in 4-kB pages and works
 the same; :attr:`SharedQTable.collapse_error` says why, and :meth:`SharedQTable.huge_kb` what
-this process maps in 2-MB pages.
+this process maps in 2-MB pages. The mapping and the collapse are :mod:`shared.pages`.
 
 Checkpoints and housekeeping
 ----------------------------
@@ -99,18 +99,15 @@ stale ones (``swarm clean``).
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import errno
 import fcntl
 import inspect
 import math
 import mmap
 import os
-import platform
 import re
 import shutil
 import struct
-import sys
 import time
 from dataclasses import dataclass
 from multiprocessing import resource_tracker, shared_memory
@@ -120,6 +117,8 @@ from typing import Any
 import numpy as np
 
 from swarm.grid import Q_SHAPE
+
+from . import pages
 
 try:  # the module CPython's SharedMemory uses; POSIX only
     import _posixshmem
@@ -162,11 +161,6 @@ _WRITERS_WORD = 17
 """Index of the writer count (byte 136)."""
 _CREATOR_WORD = 15
 """Index of the creator pid (byte 120); :meth:`SharedQTable.adopt` rewrites it."""
-HUGE_PAGE = 2 << 20
-"""Size of a transparent huge page (x86-64, arm64 with 4-kB base pages)."""
-MADV_COLLAPSE = getattr(mmap, "MADV_COLLAPSE", 25)
-"""madvise advice that makes a range's pages 2-MB pages now (Linux 6.1; Python's mmap names it
-from 3.12 on). For shmem it applies even where the mount's ``huge=`` option is ``never``."""
 _NAME_RE = re.compile(r"[A-Za-z0-9._-]{1,200}")
 _SHM_TRACK_KW = "track" in inspect.signature(shared_memory.SharedMemory.__init__).parameters
 
@@ -305,81 +299,18 @@ def _open_shm(name: str, create: bool, size: int = 0) -> shared_memory.SharedMem
     kw = {"track": False} if _SHM_TRACK_KW else {}
     shm = shared_memory.SharedMemory(name=name, create=create, size=size, **kw)
     _untrack(shm)
-    _align(shm)
+    pages.align(shm)
     return shm
-
-
-_MAP_FIXED = 0x10
-_MAP_NORESERVE = 0x4000  # both as on x86-64 and arm64 (_align runs only there)
-_mmap_fn = None
-
-
-def _libc_mmap():
-    """libc's ``mmap``, which takes an address (Python's ``mmap.mmap`` does not)."""
-    global _mmap_fn
-    if _mmap_fn is None:
-        fn = ctypes.CDLL(None, use_errno=True).mmap
-        fn.restype = ctypes.c_void_p
-        fn.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_long]
-        _mmap_fn = fn
-    return _mmap_fn
-
-
-def _address(buf: Any) -> int:
-    view = ctypes.c_char.from_buffer(buf)
-    try:
-        return ctypes.addressof(view)
-    finally:
-        del view
-
-
-def _align(shm: shared_memory.SharedMemory) -> None:
-    """Map a segment of 2 MiB or more again at a 2-MB-aligned address, so that it can be mapped in
-    2-MB pages (module docstring, "Huge pages"; with tmpfs's ``huge=never`` the kernel places a
-    file's mapping anywhere). A private, unreserved anonymous mapping one huge page longer than the
-    segment is made with Python's ``mmap``; the segment is mapped over its aligned part
-    (``MAP_FIXED``); that ``mmap`` object then stands for the segment's (``shm._mmap``; ``shm.buf``
-    is the segment's part of it, at ``shm._flock_base``), and closing it unmaps both. On any
-    failure the mapping ``SharedMemory`` made is kept."""
-    size = shm.size
-    if size < HUGE_PAGE or not sys.platform.startswith("linux") or platform.machine() not in ("x86_64", "aarch64"):
-        return
-    try:
-        fn = _libc_mmap()
-        res = mmap.mmap(-1, size + HUGE_PAGE, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | _MAP_NORESERVE)
-    except (OSError, AttributeError, ValueError):
-        return
-    base = _address(res)
-    off = -base % HUGE_PAGE
-    got = fn(base + off, size, mmap.PROT_READ | mmap.PROT_WRITE, mmap.MAP_SHARED | _MAP_FIXED, shm._fd, 0)
-    if got != base + off:  # MAP_FAILED: the reservation is untouched
-        res.close()
-        return
-    view = memoryview(res)[off : off + size]
-    try:
-        shm._buf.release()
-        shm._mmap.close()  # BufferError if something else still exports it: keep it, drop ours
-    except BufferError:
-        shm._buf = memoryview(shm._mmap)
-        view.release()
-        res.close()
-        return
-    shm._mmap, shm._buf, shm._flock_base = res, view, off
-
-
-def _base(shm: shared_memory.SharedMemory) -> int:
-    """Offset of the segment's first byte in ``shm._mmap`` (0 unless :func:`_align` moved it)."""
-    return getattr(shm, "_flock_base", 0)
 
 
 def _header_words(shm: shared_memory.SharedMemory) -> np.ndarray:
     """The header as 32 little-endian u64 words (a view that pins the mapping)."""
-    return np.frombuffer(shm._mmap, dtype="<u8", count=HEADER_SIZE // 8, offset=_base(shm))
+    return np.frombuffer(shm._mmap, dtype="<u8", count=HEADER_SIZE // 8, offset=pages.base(shm))
 
 
 def _table_flat(shm: shared_memory.SharedMemory, shape: tuple[int, ...]) -> np.ndarray:
     """The table as a 1-D float32 view (pins the mapping, so close() can never leave it dangling)."""
-    return np.frombuffer(shm._mmap, dtype="<f4", count=math.prod(shape), offset=_base(shm) + DATA_OFFSET)
+    return np.frombuffer(shm._mmap, dtype="<f4", count=math.prod(shape), offset=pages.base(shm) + DATA_OFFSET)
 
 
 @contextlib.contextmanager
@@ -427,24 +358,6 @@ def _reserve(fd: int, size: int, name: str) -> None:
             have = ""
         raise OSError(exc.errno, f"not enough shared memory in {SHM_DIR} for the table {name!r}: it needs "
                                  f"{size / 2**20:.0f} MiB{have} (in a container, raise --shm-size)") from None
-
-
-def _collapse(shm: shared_memory.SharedMemory) -> str | None:
-    """Put the segment's pages in 2-MB pages (``MADV_COLLAPSE``, see the module docstring); None
-    once done, else why not (the segment is unchanged and works the same in 4-kB pages)."""
-    madvise = getattr(shm._mmap, "madvise", None)
-    if madvise is None:  # pragma: no cover - not Linux
-        return "madvise is not available here"
-    if not hasattr(shm, "_flock_base"):
-        return "not mapped 2-MB aligned" + (" (smaller than one 2-MB page)" if shm.size < HUGE_PAGE else "")
-    # every 2-MB page mapped first: where the mount gave the file huge pages already (huge=within_size),
-    # MADV_COLLAPSE refuses a range that is in 2-MB pages but not yet mapped by this process
-    np.frombuffer(shm._mmap, np.uint8, count=shm.size, offset=_base(shm))[::HUGE_PAGE].sum()
-    try:
-        madvise(MADV_COLLAPSE, _base(shm), shm.size)  # the segment's part only, never _align's slack
-    except OSError as exc:
-        return f"MADV_COLLAPSE refused: {exc.strerror or exc}"
-    return None
 
 
 def _shm_unlink(name: str) -> None:
@@ -511,8 +424,8 @@ class SharedQTable:
             if not np.isfinite(init_arr).all():
                 raise ValueError("init must be finite")
         size = DATA_OFFSET + 4 * math.prod(shape)
-        if huge_pages and size >= HUGE_PAGE:  # whole 2-MB pages: a partial last one could not be collapsed
-            size = -(-size // HUGE_PAGE) * HUGE_PAGE
+        if huge_pages and size >= pages.HUGE_PAGE:  # whole 2-MB pages: a partial last one could not be collapsed
+            size = -(-size // pages.HUGE_PAGE) * pages.HUGE_PAGE
         try:
             shm = _open_shm(name, create=True, size=size)
         except FileExistsError:
@@ -528,7 +441,7 @@ class SharedQTable:
                 q = _table_flat(shm, shape).reshape(shape)
                 q[...] = init_arr
                 q = None
-            collapse_error = _collapse(shm) if huge_pages else "not asked for (huge_pages=False)"
+            collapse_error = pages.collapse(shm) if huge_pages else "not asked for (huge_pages=False)"
             header = _pack_header(shape, rid, os.getpid(), time.time())
             shm.buf[8 : len(header)] = header[8:]
             shm.buf[0:8] = header[:8]  # magic last: attachers reject a half-written header
@@ -681,20 +594,7 @@ class SharedQTable:
         """kB of the segment this process maps in 2-MB pages (``ShmemPmdMapped`` of its mapping in
         /proc/self/smaps); 0 where that cannot be read."""
         self._check_open()
-        start = self._flat.ctypes.data - DATA_OFFSET
-        try:
-            with open("/proc/self/smaps") as f:
-                inside = False
-                for line in f:
-                    head = line.split(None, 1)[0]
-                    if "-" in head and not head.endswith(":"):
-                        lo, hi = (int(v, 16) for v in head.split("-"))
-                        inside = lo <= start < hi
-                    elif inside and head == "ShmemPmdMapped:":
-                        return int(line.split()[1])
-        except (OSError, ValueError):
-            pass
-        return 0
+        return pages.pmd_mapped_kb(self._flat.ctypes.data - DATA_OFFSET)
 
     def _check_open(self) -> None:
         if self._closed:
