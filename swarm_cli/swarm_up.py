@@ -645,19 +645,15 @@ def _stop_all(procs: list[Proc], grace: float) -> None:
     for wave in ([p for p in procs if p.role != "recorder"], [p for p in procs if p.role == "recorder"]):
         for p in wave:
             if p.popen.poll() is None:
-                try:
+                with contextlib.suppress(ProcessLookupError):  # it ended meanwhile
                     os.killpg(p.popen.pid, signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
         t_end = time.time() + grace
         for p in wave:
             try:
                 p.popen.wait(timeout=max(0.1, t_end - time.time()))
             except subprocess.TimeoutExpired:
-                try:
+                with contextlib.suppress(ProcessLookupError):  # it ended meanwhile
                     os.killpg(p.popen.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
                 p.popen.wait()
 
 

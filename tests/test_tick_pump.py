@@ -141,16 +141,15 @@ def test_other_inbox_items_are_handled_and_a_stop_ends_the_episode_early():
 
 
 _TINY_TIMEOUTS = """
+import contextlib
 import queue
 from nodes.common import Inbox
 q = Inbox()
 for _ in range(20_000):  # as the max-rate leader's: a message, taken, then a wait of a few µs
     q.put(1)
     q.get()
-    try:
+    with contextlib.suppress(queue.Empty):  # the wait runs out at once: what is tested is that it returns
         q.get(timeout=1e-6)
-    except queue.Empty:
-        pass
 print("no hang")
 """
 
