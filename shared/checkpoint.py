@@ -25,7 +25,8 @@ import numpy as np
 
 from .qtable import LAYOUT_VERSION
 
-__all__ = ["Checkpoint", "checkpoint_label", "load_checkpoint", "write_checkpoint"]
+__all__ = ["CHECKPOINT_KEYS", "Checkpoint", "checkpoint_fields", "checkpoint_label", "load_checkpoint",
+           "write_checkpoint"]
 
 
 @dataclass(frozen=True)
@@ -134,6 +135,36 @@ def checkpoint_label(path: str | os.PathLike) -> str:
         return f"not a readable checkpoint: {type(exc).__name__}"
 
 
+CHECKPOINT_KEYS = frozenset({"q", "run_id", "episode", "shape"})
+"""What every checkpoint holds (``version`` may be absent: layout 1)."""
+
+
+def checkpoint_fields(z, path) -> tuple[str, int, tuple[int, ...], int]:
+    """(run id, episode, shape, layout version) of an open checkpoint ``z`` (an NpzFile holding
+    :data:`CHECKPOINT_KEYS`), each checked to be of the kind :func:`write_checkpoint` writes, the
+    version this build reads; ValueError naming ``path`` otherwise."""
+    try:
+        fields = {k: z[k] for k in ("run_id", "episode", "shape", "version") if k in z.files}
+    except (zipfile.BadZipFile, EOFError, TypeError, KeyError, IndexError, ValueError, OverflowError) as exc:
+        raise ValueError(f"checkpoint {path} is unreadable: {type(exc).__name__}: {exc}") from None
+    # each field of the kind write_checkpoint writes: a str scalar, integer scalars, a 1-D integer array
+    kinds = {"run_id": ("U", 0), "episode": ("ui", 0), "version": ("ui", 0), "shape": ("ui", 1)}
+    for k, a in fields.items():
+        want, ndim = kinds[k]
+        if a.dtype.kind not in want or a.ndim != ndim:
+            raise ValueError(f"checkpoint {path} is malformed: {k} is a {a.ndim}-d {a.dtype} array, not "
+                             f"{'a string' if want == 'U' else 'an integer'} {'scalar' if ndim == 0 else 'vector'}")
+    run_id = str(fields["run_id"][()])
+    episode = int(fields["episode"][()])
+    shape = tuple(int(n) for n in fields["shape"])
+    version = int(fields["version"][()]) if "version" in fields else LAYOUT_VERSION
+    if version != LAYOUT_VERSION:
+        raise ValueError(f"checkpoint {path} has layout version {version}; this build reads version {LAYOUT_VERSION}")
+    if episode < 0:
+        raise ValueError(f"checkpoint {path} has a negative episode {episode}")
+    return run_id, episode, shape, version
+
+
 def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
     """Read and validate a checkpoint written by :meth:`SharedQTable.checkpoint` (no pickle).
 
@@ -151,33 +182,18 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
     if not isinstance(z, np.lib.npyio.NpzFile):
         raise ValueError(f"checkpoint {path} is not an .npz archive of a table")
     with z:
-        missing = {"q", "run_id", "episode", "shape"} - set(z.files)
+        missing = CHECKPOINT_KEYS - set(z.files)
         if missing:
             raise ValueError(f"checkpoint {path} lacks {sorted(missing)}")
         try:
             q = z["q"]
-            fields = {k: z[k] for k in ("run_id", "episode", "shape", "version") if k in z.files}
         except (zipfile.BadZipFile, EOFError, TypeError, KeyError, IndexError, ValueError, OverflowError) as exc:
             raise ValueError(f"checkpoint {path} is unreadable: {type(exc).__name__}: {exc}") from None
-    # each field of the kind write_checkpoint writes: a str scalar, integer scalars, a 1-D integer array
-    kinds = {"run_id": ("U", 0), "episode": ("ui", 0), "version": ("ui", 0), "shape": ("ui", 1)}
-    for k, a in fields.items():
-        want, ndim = kinds[k]
-        if a.dtype.kind not in want or a.ndim != ndim:
-            raise ValueError(f"checkpoint {path} is malformed: {k} is a {a.ndim}-d {a.dtype} array, not "
-                             f"{'a string' if want == 'U' else 'an integer'} {'scalar' if ndim == 0 else 'vector'}")
-    run_id = str(fields["run_id"][()])
-    episode = int(fields["episode"][()])
-    shape = tuple(int(n) for n in fields["shape"])
-    version = int(fields["version"][()]) if "version" in fields else LAYOUT_VERSION
-    if version != LAYOUT_VERSION:
-        raise ValueError(f"checkpoint {path} has layout version {version}; this build reads version {LAYOUT_VERSION}")
+        run_id, episode, shape, version = checkpoint_fields(z, path)
     if q.dtype != np.float32:
         raise ValueError(f"checkpoint {path} holds a {q.dtype} table, not float32")
     if q.shape != shape:
         raise ValueError(f"checkpoint {path} is inconsistent: array shape {q.shape}, recorded shape {shape}")
     if not np.isfinite(q).all():
         raise ValueError(f"checkpoint {path} holds non-finite values (NaN or inf)")
-    if episode < 0:
-        raise ValueError(f"checkpoint {path} has a negative episode {episode}")
     return Checkpoint(q=q, run_id=run_id, episode=episode, shape=shape, version=version)

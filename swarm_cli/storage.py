@@ -163,21 +163,15 @@ def _reading(path: Path):
         z.close()
 
 
-CHECKPOINT_KEYS = {"q", "run_id", "episode", "shape"}
-"""What a leader's checkpoint holds (shared/checkpoint.py, as ``load_checkpoint`` requires it; its
-``version`` may be absent): read as a policy file of kind 'checkpoint'."""
-
-
 def _meta(z, path: Path) -> dict[str, Any]:
     if "meta" not in z.files:
-        if CHECKPOINT_KEYS <= set(z.files):  # `swarm node leader --checkpoint`: its table and where it was
-            from shared.qtable import LAYOUT_VERSION
+        from shared.checkpoint import CHECKPOINT_KEYS, checkpoint_fields
 
-            layout = int(z["version"]) if "version" in z.files else LAYOUT_VERSION
-            if layout != LAYOUT_VERSION:
-                raise PolicyFileError(f"{path} is a checkpoint of layout version {layout}; this program reads "
-                                      f"version {LAYOUT_VERSION}")
-            run, episode = str(z["run_id"]), int(z["episode"])
+        if CHECKPOINT_KEYS <= set(z.files):  # `swarm node leader --checkpoint`: its table and where it was
+            try:
+                run, episode, _, _ = checkpoint_fields(z, path)  # as the leader's --resume reads them
+            except ValueError as exc:
+                raise PolicyFileError(str(exc)) from None
             return {"format": FORMAT, "version": VERSION, "kind": "checkpoint", "name": f"checkpoint[{run}]",
                     "run": run, "episode": episode}
         raise PolicyFileError(f"{path} has no metadata; not a policy file")
