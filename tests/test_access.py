@@ -222,7 +222,10 @@ def test_a_swarm_with_user_password_authentication_completes(usrpwd_run):
     right = usrpwd_run["taps"]["right"]
     run = usrpwd_run["run"]
     ticks = [k for k, _, _ in right if k == Keys(run).leader_state]
-    assert len(ticks) > 0 and usrpwd_run["peers"]["right"] >= 1
+    # linked with each of the swarm's six sessions (leader, follower, planner, evaluator, recorder and
+    # swarm up's own): with Zenoh's default gossip strategy some of these links never formed
+    # (docs/emulator.md, "Access: TLS and authentication")
+    assert len(ticks) > 0 and usrpwd_run["peers"]["right"] == 6, usrpwd_run["peers"]
     clocks = [json.loads(p) for k, _, p in right if k == Keys(run).clock]
     assert clocks and clocks[-1]["phase"] == "done"
 
