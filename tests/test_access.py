@@ -147,10 +147,12 @@ def usrpwd_run(tmp_path_factory):
     bad = work / "wrong.json5"
     bad.write_text(text.replace('password: "change-me"', 'password: "not-the-password"'))
     run = f"auth{os.getpid()}"
-    # the real-time clock at 15 ticks/s makes the run last 6 s (at 30, 3 s were once too few for the right
-    # tap to hear the follower under a loaded CI run): the taps connect once the swarm is launched,
-    # and Zenoh's gossip links them to the follower only some time after that (a lockstep run of three
-    # episodes can be over in 0.4 s, before the right tap hears any follower)
+    # the real-time clock at 15 ticks/s makes the run last 6 s: the taps connect once the swarm is launched,
+    # and Zenoh's gossip links them to the other nodes only some time after that (a lockstep run of three
+    # episodes can be over in 0.4 s, before the right tap hears any follower). A right tap that heard the
+    # leader but never the follower, in two CI runs, was not slowness: with Zenoh's default gossip
+    # strategy (both peers open a link at once) their link sometimes never formed (the example file now
+    # sets `greater-zid`; docs/emulator.md, "Access: TLS and authentication")
     cmd = [sys.executable, "-m", "swarm_cli.main", "up", "--zenoh-config", "usrpwd.json5", "--episodes",
            str(EPISODES), "--followers", "1", "--planner-agents", "2000", "--clock", "realtime", "--speed", "15",
            "--run", run, "--out", str(work / "runs"), "--json"]
