@@ -278,21 +278,34 @@ def _waiting_follower(tag: str, **popen) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **popen)
 
 
+def _until_waiting(p: subprocess.Popen) -> str:
+    """Standard error of a ``_waiting_follower`` up to its first "waiting for the shared Q-table"
+    line, which it prints after 2 s of polling: the node is past its start (signal handlers set,
+    session open) whatever the machine's load. A fixed sleep guessed that start, and lost under load."""
+    seen = ""
+    while "waiting for the shared Q-table" not in seen:
+        line = p.stderr.readline()
+        if not line:  # it ended before it waited
+            raise AssertionError(seen + p.communicate(timeout=30)[1][-2000:])
+        seen += line
+    return seen
+
+
 @pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP"])  # SIGHUP: the node's terminal was closed
 def test_a_node_waiting_for_its_table_stops_on_sigterm_and_sighup(tmp_path, sig):
     import signal
     import time
 
     p = _waiting_follower("w")
-    time.sleep(3.0)  # past the node's start: it is polling for the table
+    first = _until_waiting(p)  # the wait is not silent, and the node is polling for the table
     t0 = time.monotonic()
     p.send_signal(getattr(signal, sig))
     _, err = p.communicate(timeout=30)
     assert time.monotonic() - t0 < 10, "the node waited on for its table"
+    err = first + err
     # 128 + the signal's number: 143 for SIGTERM, 129 for SIGHUP
     assert p.returncode == 128 + getattr(signal, sig), err[-2000:]
     assert "stopped while waiting for the shared Q-table" in err, err[-2000:]
-    assert "waiting for the shared Q-table" in err.split("stopped while")[0]  # the wait was not silent
 
 
 def test_a_leader_whose_startup_wait_runs_out_says_what_it_flies_without():
@@ -312,7 +325,7 @@ def test_a_node_started_under_nohup_keeps_on_through_sighup():
 
     p = _waiting_follower("nh", preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
     try:
-        time.sleep(3.0)
+        _until_waiting(p)
         p.send_signal(signal.SIGHUP)
         time.sleep(1.5)
         assert p.poll() is None, p.communicate()[1][-2000:]
