@@ -229,8 +229,9 @@ def test_a_repeated_clock_message_is_acted_on_once_until_a_leader_has_left():
         assert got == ["start", "end"] and n.counters["clock_repeats_ignored"] == 2
         lead = Node(argparse.Namespace(run=RUN, node="leader", zenoh_mode=None, zenoh_listen="tcp/127.0.0.1:0",
                                        zenoh_connect=ep, zenoh_config=None, faults=None, wire=None), "leader")
+        leaders = n._track_alive("leader", lambda *_: None)
         lead.ready()
-        time.sleep(0.5)  # its token has reached the other session
+        assert _wait(lambda: "leader" in leaders), "the leader's token never reached the other session"
         n._deliver(("clock", start, key))  # a leader came, but none left: still a copy
         assert n.counters["clock_repeats_ignored"] == 3
         # what a faulty link still holds of this leader comes out after it has gone: received before,
