@@ -20,6 +20,7 @@ import json
 import struct
 import zlib
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 from sys import intern
 from typing import Any
@@ -110,7 +111,18 @@ def read_recordings(paths: list[str | Path]) -> Recording:
         times = [td.messages[0][0] for td in r.topics.values() if td.messages]
         return min(times) if times else float("inf")
 
+    def last_time(r: Recording) -> float:
+        times = [td.messages[-1][0] for td in r.topics.values() if td.messages]
+        return max(times) if times else float("-inf")
+
     recs.sort(key=first_time)  # the order they were written, whatever the order given
+    for a, b in zip(recs, recs[1:], strict=False):
+        # one recorder writes its files one after the other: files whose times overlap are copies,
+        # or the work of two recorders at once, and merged they would count every message twice
+        if first_time(b) < last_time(a):
+            raise ValueError(f"{a.path} and {b.path} overlap in time ({_utc(first_time(b))} to "
+                             f"{_utc(min(last_time(a), last_time(b)))}): the files of one recording follow "
+                             "each other; is one a copy of the other, or written by a second recorder?")
     topics: dict[str, TopicData] = {}
     for rec in recs:
         for name, td in rec.topics.items():
@@ -135,6 +147,11 @@ def read_recordings(paths: list[str | Path]) -> Recording:
                       "gap_before_s": (min(times) - prev_end) / 1e9 if times and prev_end is not None else None})
         prev_end = max(times) if times else prev_end
     return Recording(recs[0].path, topics, last.truncated, last.error, sum(r.orphans for r in recs), skipped, parts)
+
+
+def _utc(ns: float) -> str:
+    """A log time [ns since the epoch] as UTC to the millisecond."""
+    return datetime.fromtimestamp(ns / 1e9, tz=UTC).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3] + " UTC"
 
 
 def _node_of(topic: str, channel: Channel, schema: str | None) -> str | None:

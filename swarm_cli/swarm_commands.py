@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -312,7 +313,7 @@ def analyze(recordings, out_dir, episode, as_json):
     say_text(as_json, format_report(result))
     if len(recordings) == 1:
         first = recordings[0]
-        stem = first.name.split(".")[0]
+        stem = re.sub(r"\.\d+$", "", first.stem)  # run.2.mcap -> run, as the recorder numbers its files
         siblings = [p for p in recording_files(first.with_name(stem + first.suffix)) if p.resolve() != first.resolve()]
         if siblings:
             say_text(as_json, f"note: this run's recording has more files ({', '.join(map(str, siblings))}); give "

@@ -226,6 +226,21 @@ def test_the_files_of_a_restarted_recorder_are_analysed_as_one_recording(tmp_pat
     assert "BEGINS LATE" in cli.stdout
     with pytest.raises(ValueError, match="given twice"):
         analyze([first, first])
+    copy = tmp_path / "copy_of_r.mcap"  # the same messages under another name: merged, every count doubled
+    copy.write_bytes(first.read_bytes())
+    with pytest.raises(ValueError, match=r"r\.mcap and .*copy_of_r\.mcap overlap in time .*a copy of the other"):
+        analyze([first, copy, second])
+    # the note of more files knows a dotted name's numbered parts, as the recorder names them
+    dotted = tmp_path / "dots"
+    dotted.mkdir()
+    (dotted / "exp.v2.mcap").write_bytes(first.read_bytes())
+    (dotted / "exp.v2.1.mcap").write_bytes(second.read_bytes())
+    (dotted / "exp.mcap").write_bytes(first.read_bytes())  # another recording, not a part of this one
+    for given, other in (("exp.v2.mcap", "exp.v2.1.mcap"), ("exp.v2.1.mcap", "exp.v2.mcap")):
+        cli = subprocess.run([sys.executable, "-m", "swarm_cli.main", "analyze", str(dotted / given)],
+                             capture_output=True, text=True, timeout=120)
+        assert cli.returncode == 0, cli.stderr
+        assert f"this run's recording has more files ({dotted / other})" in cli.stdout + cli.stderr, cli.stderr
     other = tmp_path / "o.mcap"
     write(other, [(0, k) for k in range(31)], run="otherrun")
     with pytest.raises(ValueError, match="different runs"):
