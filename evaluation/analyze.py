@@ -8,16 +8,13 @@
   the learning-curve and trajectory plots.
 - :func:`format_report`: the result as text.
 
-``python -m evaluation.analyze FILE.mcap [--out DIR] [--json]`` prints the report.
+``python -m evaluation.analyze FILE.mcap [--out DIR] [--json]`` is ``swarm analyze``.
 """
 
 from __future__ import annotations
 
-import argparse
 import bisect
-import json
 import math
-import sys
 from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Any
@@ -70,16 +67,22 @@ def episode_coverage(rec: Recording, flights: dict[int, list[tuple[int, bool]]])
     no recorded start: the recording began, or resumed, inside them), ``missing`` (episodes
     between first and last of which nothing was recorded), ``run_episodes`` (the clock's
     ``episodes`` field), ``done`` (the clock's 'done' was recorded), ``begins_late`` (the first
-    episode is not 0) and ``ends_early`` (no 'done': the recording stops before the run's end).
-    None without clock or leader messages."""
+    episode is not 0), ``ends_early`` (no 'done': the recording stops before the run's end),
+    ``stopped_after`` (the episodes flown by the 'done': a stopped leader's 'done' names fewer than
+    the run's) with ``stopped_early``, and ``cut`` (episodes whose last recorded flight started but
+    has no recorded end). None without clock or leader messages."""
     run_episodes = None
     done = False
+    stopped_after = None
     for td in rec.topics.values():
         if td.schema == "clock":
             for _, m in td.messages:
                 if isinstance(m.get("episodes"), int):
                     run_episodes = m["episodes"]
-                done = done or m.get("phase") == "done"
+                if m.get("phase") == "done":
+                    done = True
+                    if isinstance(m.get("episode"), int):
+                        stopped_after = m["episode"]
     seen = {m["episode"] for td in rec.topics.values() if td.schema == "leader_state" for _, m in td.messages
             if isinstance(m.get("episode"), int)}
     started = set(flights)
@@ -90,7 +93,9 @@ def episode_coverage(rec: Recording, flights: dict[int, list[tuple[int, bool]]])
     missing = [e for e in range(first, last + 1) if e not in held]
     return {"first": first, "last": last, "started": len(started), "partial": sorted(seen - started),
             "missing": missing, "run_episodes": run_episodes, "done": done, "begins_late": first > 0,
-            "ends_early": not done}
+            "ends_early": not done, "stopped_after": stopped_after,
+            "stopped_early": stopped_after is not None and run_episodes is not None and stopped_after < run_episodes,
+            "cut": sorted(e for e, fl in flights.items() if not fl[-1][1])}
 
 
 def _spans(eps: list[int]) -> str:
@@ -527,6 +532,10 @@ def format_report(result: dict[str, Any]) -> str:
         if cov["ends_early"]:
             lines.append(f"ENDS EARLY: no 'done' of the clock; the recording stops in or after episode {cov['last']}, "
                          "before the run's end")
+        if cov.get("stopped_early"):
+            n = cov["stopped_after"]
+            lines.append(f"STOPPED EARLY: the leader stopped the run after {n} of its {cov['run_episodes']} episodes"
+                         + (f"; episode {n} was started and not flown to its end" if n in cov["cut"] else ""))
     for topic, bad in (result.get("invalid") or {}).items():
         lines.append(f"INVALID: {bad['count']} messages of {topic} are not JSON objects or do not fit their schema, "
                      f"and are left out (the first: {bad['first']})")
@@ -573,6 +582,15 @@ def format_report(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _processes_flag(processes: int, unfinished: int) -> str:
+    """What a link row's counts are made of, when not one process's final report: summed over a
+    restarted node's processes, or short of a killed process's last second (link_table)."""
+    if processes > 1:
+        return f"  (restarted: {processes} processes summed" + (f", {unfinished} without a final report)"
+                                                                 if unfinished else ")")
+    return "  (no final report)" if unfinished else ""
+
+
 def _format_links(links: list[dict[str, Any]], runs: list[str]) -> list[str]:
     if not links:
         return []
@@ -593,11 +611,7 @@ def _format_links(links: list[dict[str, Any]], runs: list[str]) -> list[str]:
         for r in faulted:
             loss = "-" if r["loss_rate"] is None else f"{100 * r['loss_rate']:.1f}%"
             flag = "" if r["balanced"] else "  UNBALANCED"
-            if r["processes"] > 1:
-                flag += f"  (restarted: {r['processes']} processes summed"
-                flag += f", {r['unfinished']} without a final report)" if r["unfinished"] else ")"
-            elif not r["final"]:
-                flag += "  (no final report)"
+            flag += _processes_flag(r["processes"], r["unfinished"])
             flag += f"  (+{r['exempt']} exempt)" if r["exempt"] else ""
             lines.append(f"{r['node']:<{wn}}  {rel(r['key']):<{w}}  {r['rule']:<{wr}} {r['unit']:<5} "
                          f"{r['offered']:>7} {r['recorded']:>8} {r['dropped']:>7} {loss:>6} {r['duplicated']:>5} "
@@ -610,31 +624,21 @@ def _format_links(links: list[dict[str, Any]], runs: list[str]) -> list[str]:
     for node, rows in sorted(clean.items()):
         off = sum(r["offered"] for r in rows)
         dlv = sum(r["delivered"] for r in rows)
-        lines.append(f"{node}: {len(rows)} clean links, {off} messages offered, {dlv} delivered")
+        flag = _processes_flag(max(r["processes"] for r in rows), max(r["unfinished"] for r in rows))
+        lines.append(f"{node}: {len(rows)} clean links, {off} messages offered, {dlv} delivered{flag}")
     bad = [r for r in links if not r["balanced"]]
     if bad:
         lines.append(f"{len(bad)} link reports do not balance (offered - dropped + duplicated != delivered + pending)")
     return lines
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m evaluation.analyze", description="Analyse a swarm recording.")
-    p.add_argument("path", nargs="+", help="MCAP file(s) written by the recorder: several files of one run "
-                   "(RUN.mcap RUN.1.mcap ...) are read as one recording.")
-    p.add_argument("--out", default=None, help="Directory for the PNG plots.")
-    p.add_argument("--episode", type=int, default=None, help="Episode of the trajectory plot (default: last).")
-    p.add_argument("--json", action="store_true", help="Print the result as one JSON line (last line of stdout).")
-    a = p.parse_args(argv)
-    try:
-        result = analyze(a.path, a.out, a.episode)
-    except (OSError, ValueError) as exc:
-        print(f"analyze: {exc}", file=sys.stderr)
-        return 2
-    print(format_report(result), file=sys.stderr if a.json else sys.stdout)
-    if a.json:
-        print(json.dumps(result), flush=True)
-    return 0
+def main(argv: list[str] | None = None) -> None:
+    """``python -m evaluation.analyze ...`` is ``swarm analyze ...``: one command, one set of
+    arguments, errors and exit statuses (it was a second parser with laxer rules)."""
+    from swarm_cli.swarm_commands import analyze as command
+
+    command.main(args=argv, prog_name="python -m evaluation.analyze")
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()

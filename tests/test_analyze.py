@@ -121,6 +121,28 @@ def test_whole_episodes_missing_and_a_recording_that_begins_late_are_reported(tm
     assert "MISSING EPISODES: 4–5 (2)" in report
     assert "BEGINS LATE: the recording begins at episode 2, inside it" in report and "ENDS EARLY" in report
 
+def test_a_run_stopped_early_is_said_and_its_unflown_episode_named(tmp_path):
+    """A leader stopped (Ctrl-C) in episode 1 of a run of 4: its 'done' names 1 episode flown. The
+    recording holds all of that, ends properly, and is not cut: the report says the run itself
+    stopped early, and that episode 1 was started but not flown to its end."""
+    path = tmp_path / "stopped.mcap"
+    rec, feed = _recording(path)
+    feed(K.clock, clock_of(0, "start"))
+    for k in range(31):
+        feed(K.leader_state, encode("leader_state", RUN, **leader_fields(k, 0)))
+    feed(K.clock, clock_of(0, "end"))
+    feed(K.clock, clock_of(1, "start"))
+    feed(K.leader_state, encode("leader_state", RUN, **leader_fields(0, 1)))
+    feed(K.clock, encode("clock", RUN, episode=1, tick=0, phase="done", episodes=4, steps=30, followers=1))
+    rec.stop()
+    res = analyze(path)
+    cov = res["episodes"]
+    assert cov["done"] and not cov["ends_early"] and not res["truncated"]
+    assert cov["stopped_early"] and cov["stopped_after"] == 1 and cov["cut"] == [1]
+    assert ("STOPPED EARLY: the leader stopped the run after 1 of its 4 episodes; episode 1 was started and not "
+            "flown to its end") in format_report(res)
+
+
 def test_rates_are_intervals_per_second_and_nodes_are_who_sent(tmp_path):
     """Eleven messages 0.1 s apart are 10 Hz; a leader and an evaluator started without --node
     (``<role>-<pid>``) get the messages of the keys of their role, and a message that names its
@@ -318,6 +340,25 @@ def test_a_restarted_nodes_link_counts_are_summed_over_its_processes():
     assert r["loss_rate"] == 21 / 70
     text = "\n".join(_format_links([r], ["r1"]))
     assert "(restarted: 2 processes summed, 1 without a final report)" in text and "(+3 exempt)" in text
+    # a clean link's row is flagged as well (its node's line said nothing of the restart)
+    clean = {**r, "rule": "", "node": "follower-1"}
+    assert ("follower-1: 1 clean links, 70 messages offered, 49 delivered  (restarted: 2 processes summed, 1 "
+            "without a final report)") in _format_links([clean], ["r1"])
+    alone = {**clean, "processes": 1, "unfinished": 1, "final": False}
+    assert _format_links([alone], ["r1"])[-1].endswith("49 delivered  (no final report)")
+    assert _format_links([{**alone, "unfinished": 0, "final": True}], ["r1"])[-1].endswith("49 delivered")
     old = TopicData(links.topic, "link_counts", "follower-0", messages=[(0, msg(None, True, row(8, 2)))])
     (r,) = link_table(Recording(Path("x.mcap"), {old.topic: old}, truncated=False))
     assert r["processes"] == 1 and r["final"] and r["exempt"] == 0 and r["offered"] == 8
+
+
+def test_python_m_evaluation_analyze_is_swarm_analyze(tmp_path):
+    """The module's own entry point had a second, laxer parser: an empty file, or a negative
+    --episode, passed with status 0. It is now the `swarm analyze` command itself."""
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    for args, status, words in (([str(empty)], 1, "no message could be read"),
+                                ([str(empty), "--episode", "-5"], 2, "-5 is not in the range x>=0")):
+        r = subprocess.run([sys.executable, "-m", "evaluation.analyze", *args], capture_output=True, text=True,
+                           timeout=120)
+        assert r.returncode == status and words in r.stderr and "Traceback" not in r.stderr, r.stderr[-2000:]

@@ -91,6 +91,7 @@ def test_message_counts_are_what_the_run_implies(swarm_run):
     cov = rec["episodes"]
     assert (cov["first"], cov["last"], cov["missing"], cov["run_episodes"]) == (0, EPISODES - 1, [], EPISODES)
     assert cov["done"] and not cov["begins_late"] and not cov["ends_early"]
+    assert not cov["stopped_early"] and cov["stopped_after"] == EPISODES and cov["cut"] == []
     # every tick stream is complete: no missing ticks on the lossless loopback
     for key, gap in rec["gaps"].items():
         assert gap.get("missing_ticks", 0) == 0, key
