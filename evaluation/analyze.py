@@ -426,6 +426,25 @@ def episode_paths(rec: Recording, episode: int | None, flights: dict[int, list[t
     return ep, {k: [(x, y) for e, t, x, y in pts if e == ep and t >= since] for k, pts in streams.items()}
 
 
+def curve_runs(episodes: list[int]) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+    """The learning curve's sorted episodes split where points are missing: the index ranges
+    [i, j) of the runs to draw as lines, and the (first, last) episodes of each hole. The
+    curve's step is its most common one (the evaluator's stride); a longer step is a hole
+    (episodes the recording lacks, a recorder's outage say)."""
+    steps = Counter(b - a for a, b in zip(episodes, episodes[1:], strict=False) if b > a)
+    if not steps:
+        return ([(0, len(episodes))] if episodes else []), []
+    stride = max(steps.items(), key=lambda kv: (kv[1], -kv[0]))[0]
+    runs, holes, start = [], [], 0
+    for i in range(1, len(episodes)):
+        if episodes[i] - episodes[i - 1] > stride:
+            runs.append((start, i))
+            holes.append((episodes[i - 1] + stride, episodes[i] - stride))
+            start = i
+    runs.append((start, len(episodes)))
+    return runs, holes
+
+
 def write_plots(rec: Recording, out_dir: Path, gamma: list[dict[str, Any]] | None = None,
                 episode: int | None = None, flights: dict[int, list[tuple[int, bool]]] | None = None
                 ) -> dict[str, str]:
@@ -452,9 +471,16 @@ def write_plots(rec: Recording, out_dir: Path, gamma: list[dict[str, Any]] | Non
         se = [g["sigma"] / math.sqrt(g["n"]) if g.get("n") else 0.0 for g in pts]
         fig = Figure(figsize=(6.4, 4.2))
         ax = fig.add_subplot()
-        ax.fill_between(ep, [m - s for m, s in zip(mu, se, strict=True)], [m + s for m, s in zip(mu, se, strict=True)],
-                        alpha=0.25, lw=0, label="±1 standard error (σ/√n)")
-        ax.plot(ep, mu, marker="o", ms=3, label="Γ_Ave")
+        runs, holes = curve_runs(ep)
+        for n, (i, j) in enumerate(runs):  # not drawn across episodes the recording lacks
+            lo = [m - s for m, s in zip(mu[i:j], se[i:j], strict=True)]
+            hi = [m + s for m, s in zip(mu[i:j], se[i:j], strict=True)]
+            ax.fill_between(ep[i:j], lo, hi, alpha=0.25, lw=0, color="C0",
+                            label="±1 standard error (σ/√n)" if n == 0 else None)
+            ax.plot(ep[i:j], mu[i:j], marker="o", ms=3, color="C0", label="Γ_Ave" if n == 0 else None)
+        for n, (a, b) in enumerate(holes):
+            ax.axvspan(a - 0.5, b + 0.5, color="0.85", lw=0,
+                       label="not in this recording" if n == 0 else None)
         ax.set_xlabel("episode")
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_ylabel("Γ_Ave [m]")

@@ -362,3 +362,16 @@ def test_python_m_evaluation_analyze_is_swarm_analyze(tmp_path):
         r = subprocess.run([sys.executable, "-m", "evaluation.analyze", *args], capture_output=True, text=True,
                            timeout=120)
         assert r.returncode == status and words in r.stderr and "Traceback" not in r.stderr, r.stderr[-2000:]
+
+
+def test_the_learning_curve_is_not_drawn_across_episodes_the_recording_lacks():
+    """Γ every episode but 18–23 (a recorder's outage): two runs of points, one hole; with a stride
+    of 5 only a longer step is a hole; one point, or none, is one run or nothing."""
+    from evaluation.analyze import curve_runs
+
+    eps = [*range(0, 18), *range(24, 41)]
+    assert curve_runs(eps) == ([(0, 18), (18, 35)], [(18, 23)])
+    assert curve_runs(list(range(0, 41, 5))) == ([(0, 9)], [])
+    assert curve_runs([0, 5, 10, 25, 30, 35]) == ([(0, 3), (3, 6)], [(15, 20)])
+    assert curve_runs([3, 3, 4]) == ([(0, 3)], [])  # an episode published twice (a resumed leader) is no hole
+    assert curve_runs([7]) == ([(0, 1)], []) and curve_runs([]) == ([], [])
