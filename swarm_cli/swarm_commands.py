@@ -296,8 +296,18 @@ def analyze(recordings, out_dir, episode, as_json):
     RUN.1.mcap`. Given one of them alone, it says which others there are. A file cut short (a
     recorder killed) is read up to its last complete chunk and said TRUNCATED; unreadable parts
     are skipped and said DAMAGED.
-    Exit status 1 when no message could be read or the plots could not be written (the report
-    is printed all the same), 2 for bad arguments."""
+
+    The table, per topic: count; rate Hz (count - 1 over the topic's span of log times); max gap s
+    (the longest interval between two of its messages); missing (ticks the stream owes by the
+    recorded clock's flights and does not hold: a lossless run has 0; see docs/emulator.md,
+    "What swarm analyze counts"). Γ_Ave is in metres, lower is better. The links' table gives
+    each faulted link's counters where its node receives (offered, dropped, delivered, ...;
+    "seen dup" and "seen ooo": duplicates and out-of-order messages the receiver noticed).
+
+    Exit status 1 when a file cannot be read as an MCAP recording, a file is given twice, the
+    files are of different runs or overlap, no message could be read, the plots could not be
+    written, or --episode has no state message (the report is printed all the same where there
+    is one); 2 for bad arguments (a missing file, a directory, a negative --episode)."""
     from evaluation.analyze import analyze as run_analyze
     from evaluation.analyze import format_report
 
