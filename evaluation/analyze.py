@@ -493,22 +493,28 @@ def write_plots(rec: Recording, out_dir: Path, gamma: list[dict[str, Any]] | Non
         plots["learning_curve"] = str(p)
     ep, paths = episode_paths(rec, episode, flights)
     if any(paths.values()):
+        from matplotlib import colormaps
+
         fig = Figure(figsize=(6.4, 6.0))
         ax = fig.add_subplot()
-        for label, xy in paths.items():
-            if not xy:
-                continue
+        drawn = [(label, xy) for label, xy in paths.items() if xy]
+        many = len(drawn) > 12  # beyond the legend's room: the leader alone is named, every UAV its own colour
+        uavs = sum(1 for label, _ in drawn if not (label == "leader" or "/leader/" in label))
+        shades = colormaps["turbo"].resampled(max(len(drawn), 2))
+        for n, (label, xy) in enumerate(drawn):
             xs, ys = zip(*xy, strict=True)
             lead = label == "leader" or "/leader/" in label
-            line, = ax.plot(xs, ys, lw=2.0 if lead else 1.0, color="k" if lead else None, label=label)
+            color = "k" if lead else (shades(n) if many else None)
+            line, = ax.plot(xs, ys, lw=2.0 if lead else 1.0, color=color,
+                            label="leader" if lead and many else (None if many else label))
             ax.plot(xs[0], ys[0], marker="o", color=line.get_color(), ms=4)
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
-        ax.set_title(f"Trajectories, episode {ep} (o: start)")
+        ax.set_title(f"Trajectories, episode {ep} (o: start)"
+                     + (f"; {uavs} followers, one colour each" if many else ""))
         ax.grid(alpha=0.3)
-        if len(paths) <= 12:
-            ax.legend(fontsize="small")
+        ax.legend(fontsize="small")
         fig.tight_layout()
         p = out_dir / f"{stem}_trajectories.png"
         fig.savefig(p, dpi=120)
