@@ -345,6 +345,7 @@ def analyze(path: str | Path | Recording | list[str | Path], out_dir: str | Path
         "messages": rec.message_count, "duration_s": ((t_max - t_min) / 1e9 if t_min is not None else 0.0),
         "gamma": gamma, "topics": topics, "nodes": dict(sorted(nodes.items())),
         "node_rates": {who: _rate(node_times[who]) for who in sorted(nodes)}, "gaps": gaps,
+        "staleness": staleness_table(rec), "tick_timeouts": tick_timeouts(rec),
         "liveliness": liveliness, "links": link_table(rec), "damaged": rec.skipped, "orphans": rec.orphans,
         "episodes": coverage,
         "invalid": {name: {"count": td.invalid, "first": td.first_invalid} for name, td in sorted(rec.topics.items())
@@ -357,6 +358,37 @@ def analyze(path: str | Path | Recording | list[str | Path], out_dir: str | Path
             result["plots"] = {}
             result["plot_error"] = f"cannot write the plots into {out_dir}: {exc.strerror or exc}"
     return result
+
+
+def staleness_table(rec: Recording) -> dict[str, dict[str, int]]:
+    """What each follower node flew on: node → {staleness → number of its UAVs' states}, the
+    staleness of a ``follower_state`` being how many ticks old the leader's newest broadcast was
+    when the state was built (0: this tick's; more where the leader's broadcasts were lost or
+    late: docs/emulator.md, "Faults on any link")."""
+    table: dict[str, Counter] = defaultdict(Counter)
+    for td in rec.topics.values():
+        if td.schema == "follower_state":
+            for _, m in td.messages:
+                if isinstance(m.get("staleness"), int):
+                    table[m.get("node") or td.node or "?"][m["staleness"]] += 1
+    return {node: {str(s): n for s, n in sorted(c.items())} for node, c in sorted(table.items())}
+
+
+def tick_timeouts(rec: Recording) -> dict[str, int]:
+    """Leader node → the lockstep ticks that ended at their deadline with some acknowledgement
+    missing, by the ``tick_timeouts`` counter of its status messages: the last of each of its
+    processes, summed (a leader restarted with --resume counts afresh)."""
+    last: dict[tuple[str, Any], int] = {}
+    for td in rec.topics.values():
+        if td.schema == "status":
+            for _, m in td.messages:
+                v = (m.get("counters") or {}).get("tick_timeouts")
+                if m.get("role") == "leader" and isinstance(v, int | float):
+                    last[(m["node"], m.get("pid"))] = int(v)
+    out: dict[str, int] = defaultdict(int)
+    for (node, _), v in last.items():
+        out[node] += v
+    return dict(sorted(out.items()))
 
 
 def link_table(rec: Recording) -> list[dict[str, Any]]:
@@ -600,6 +632,7 @@ def format_report(result: dict[str, Any]) -> str:
     lines.append("messages per node: " + (", ".join(f"{k} {v} ({_fmt(rates.get(k), '.1f')} Hz)"
                                                    for k, v in result["nodes"].items()) or "-"))
     lines += _format_links(result.get("links") or [], result["runs"])
+    lines += _format_staleness(result.get("staleness") or {}, result.get("tick_timeouts") or {})
     if result["gamma"]:
         lines.append("")
         lines.append(f"{'episode':>7} {'Γ_Ave':>12} {'σ':>12} {'n':>6}")
@@ -612,6 +645,22 @@ def format_report(result: dict[str, Any]) -> str:
     if result.get("plot_error"):
         lines.append(f"PLOTS NOT WRITTEN: {result['plot_error']}")
     return "\n".join(lines)
+
+
+def _format_staleness(stale: dict[str, dict[str, int]], timeouts: dict[str, int]) -> list[str]:
+    lines = []
+    if stale:
+        lines += ["", "what the followers flew on (staleness of the leader's newest broadcast, in ticks; 0: this "
+                      "tick's):"]
+        for node, counts in stale.items():
+            n = sum(counts.values())
+            mean = sum(int(s) * c for s, c in counts.items()) / n
+            lines.append(f"  {node}: " + ", ".join(f"{s}: {c}" for s, c in counts.items())
+                         + f" (mean {mean:.2f} over {n} states)")
+    for node, v in timeouts.items():
+        lines.append(f"{node}: {v} lockstep ticks ended at their deadline with some acknowledgement missing "
+                     "(tick_timeouts)")
+    return lines
 
 
 def _processes_flag(processes: int, unfinished: int) -> str:

@@ -375,3 +375,25 @@ def test_the_learning_curve_is_not_drawn_across_episodes_the_recording_lacks():
     assert curve_runs([0, 5, 10, 25, 30, 35]) == ([(0, 3), (3, 6)], [(15, 20)])
     assert curve_runs([3, 3, 4]) == ([(0, 3)], [])  # an episode published twice (a resumed leader) is no hole
     assert curve_runs([7]) == ([(0, 1)], []) and curve_runs([]) == ([], [])
+
+
+def test_what_the_followers_flew_on_and_the_leaders_tick_timeouts_are_reported(tmp_path):
+    """The staleness of every follower state, counted per node, and the leader's tick_timeouts by
+    its status messages: the last of each of its processes, summed (a resumed leader counts anew)."""
+    path = tmp_path / "stale.mcap"
+    rec, feed = _recording(path)
+    feed(K.clock, clock_of(0, "start"))
+    for k, stale in enumerate((0, 0, 1, 2, 0, 1)):
+        feed(K.follower_state("f1"), encode("follower_state", RUN, **{**follower_fields("f1", 0, k),
+                                                                       "staleness": stale, "leader_tick": k - stale}))
+    for pid, values in ((10, (1, 3)), (11, (2,))):  # 3 by the first process (killed), 2 by its successor
+        for v in values:
+            feed(K.status("leader"), encode("status", RUN, node="leader", role="leader", pid=pid, state="running",
+                                            counters={"tick_timeouts": float(v)}, time=1.0))
+    rec.stop()
+    res = analyze(path)
+    assert res["staleness"] == {"f1": {"0": 3, "1": 2, "2": 1}}
+    assert res["tick_timeouts"] == {"leader": 5}
+    report = format_report(res)
+    assert "  f1: 0: 3, 1: 2, 2: 1 (mean 0.67 over 6 states)" in report
+    assert "leader: 5 lockstep ticks ended at their deadline" in report
