@@ -529,13 +529,12 @@ def write_plots(rec: Recording, out_dir: Path, gamma: list[dict[str, Any]] | Non
 
         fig = Figure(figsize=(6.4, 6.0))
         ax = fig.add_subplot()
-        drawn = [(label, xy) for label, xy in paths.items() if xy]
+        drawn = [(label, xy, label == "leader" or "/leader/" in label) for label, xy in paths.items() if xy]
         many = len(drawn) > 12  # beyond the legend's room: the leader alone is named, every UAV its own colour
-        uavs = sum(1 for label, _ in drawn if not (label == "leader" or "/leader/" in label))
+        uavs = sum(1 for _, _, lead in drawn if not lead)
         shades = colormaps["turbo"].resampled(max(len(drawn), 2))
-        for n, (label, xy) in enumerate(drawn):
+        for n, (label, xy, lead) in enumerate(drawn):
             xs, ys = zip(*xy, strict=True)
-            lead = label == "leader" or "/leader/" in label
             color = "k" if lead else (shades(n) if many else None)
             line, = ax.plot(xs, ys, lw=2.0 if lead else 1.0, color=color,
                             label="leader" if lead and many else (None if many else label))

@@ -536,6 +536,9 @@ def test_a_swarm_survives_the_crash_of_each_node_in_turn(tmp_path):
     assert _last_json(logs["recorder.1"])["path"] == str(second)
     rec2 = analyze(second)
     assert not rec2["truncated"] and rec2["topics"][f"flock/{run}/clock"]["count"] >= 2 * (EPISODES - resume_at)
+    # the resumed leader's 'done' counts the whole run's episodes, not its own: no STOPPED EARLY
+    cov2 = rec2["episodes"]
+    assert cov2["done"] and cov2["stopped_after"] == EPISODES and not cov2["stopped_early"] and cov2["cut"] == []
 
     # the table: finite (load_checkpoint rejects NaN and inf), learned, and saved at the end
     table_ck = load_checkpoint(ck)
