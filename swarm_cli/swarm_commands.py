@@ -318,6 +318,9 @@ def analyze(recordings, out_dir, episode, as_json):
     recording = recordings[0] if len(recordings) == 1 else ", ".join(map(str, recordings))
     try:
         result = run_analyze(list(recordings), out_dir, episode)
+    except KeyboardInterrupt:  # as `swarm up` and the nodes end on Ctrl-C (click's own: "Aborted!", status 1)
+        click.echo(f"swarm analyze: interrupted; {recording} is left as it was", err=True)
+        sys.exit(130)
     except Exception as exc:  # noqa: BLE001 - an unreadable recording gets one clear error
         raise click.ClickException(f"cannot analyse {recording}: {exc}") from None
     say_text(as_json, format_report(result))

@@ -397,3 +397,23 @@ def test_what_the_followers_flew_on_and_the_leaders_tick_timeouts_are_reported(t
     report = format_report(res)
     assert "  f1: 0: 3, 1: 2, 2: 1 (mean 0.67 over 6 states)" in report
     assert "leader: 5 lockstep ticks ended at their deadline" in report
+
+
+def test_ctrl_c_on_swarm_analyze_ends_with_status_130(tmp_path, monkeypatch):
+    """As `swarm up` and the nodes do (click's default was "Aborted!" and status 1)."""
+    from click.testing import CliRunner
+
+    import evaluation.analyze as an
+    from swarm_cli.swarm_commands import analyze as command
+
+    path = tmp_path / "r.mcap"
+    rec, feed = _recording(path)
+    feed(K.clock, clock_of(0, "start"))
+    rec.stop()
+
+    def interrupted(*_a, **_k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(an, "analyze", interrupted)
+    r = CliRunner().invoke(command, [str(path)])
+    assert r.exit_code == 130 and "interrupted" in r.output and path.stat().st_size > 0, r.output
