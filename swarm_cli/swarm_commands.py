@@ -309,7 +309,7 @@ def analyze(recordings, out_dir, episode, as_json):
     written, or --episode has no state message (the report is printed all the same where there
     is one); 2 for bad arguments (a missing file, a directory, a negative --episode)."""
     from evaluation.analyze import analyze as run_analyze
-    from evaluation.analyze import format_report
+    from evaluation.report import format_report
 
     from .swarm_up import recording_files
 

@@ -313,8 +313,9 @@ def test_a_restarted_nodes_link_counts_are_summed_over_its_processes():
     (older recordings) is one process."""
     from pathlib import Path
 
-    from evaluation.analyze import _format_links, link_table
+    from evaluation.analyze import link_table
     from evaluation.recording import Recording, TopicData
+    from evaluation.report import _format_links
 
     key = "flock/r1/leader/state"
 
