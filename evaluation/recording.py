@@ -365,8 +365,9 @@ def _file_end(f, size: int, skipped: list[dict[str, Any]] | None = None) -> tupl
     if not _summary_crc_ok(f, size):
         if skipped is not None:
             start = size - len(MAGIC) - FOOTER_SIZE
-            skipped.append({"offset": start, "bytes": FOOTER_SIZE, "error": "the summary section or the footer "
-                            "fails its check (CRC); the file was read record by record instead"})
+            skipped.append({"offset": start, "bytes": FOOTER_SIZE, "summary": True,
+                            "error": "the summary section or the footer fails its check (CRC); the file was read "
+                                     "record by record instead"})
         return True, None
     try:
         from mcap.reader import make_reader

@@ -39,7 +39,11 @@ def format_report(result: dict[str, Any]) -> str:
         lines.append(f"TRUNCATED (no footer; read up to the last complete chunk): {result.get('error') or ''}".rstrip())
     for d in result.get("damaged") or []:
         span = f"bytes {d['offset']}..{d['offset'] + d['bytes'] - 1}"
-        if d.get("trailing"):
+        if d.get("summary"):  # the index failed its check: nothing is skipped, the records are read one by one
+            lines.append(f"DAMAGED: {span} (the footer) and the summary section it points to fail their check (CRC) "
+                         "and are not used; the records were read one by one from the start instead, which by itself "
+                         "loses nothing (a file written over, or joined to another, shows this too)")
+        elif d.get("trailing"):
             lines.append(f"DAMAGED: {span} follow the recording's end (its footer and closing magic) and are not read "
                          "(appended to the file)")
         else:

@@ -200,8 +200,28 @@ def test_a_damaged_summary_is_caught_by_its_crc_and_the_file_read_record_by_reco
     bad.write_bytes(bytes(data))
     rec = read_recording(bad)
     assert set(rec.topics) == set(full.topics) and rec.message_count == full.message_count
-    assert any("fails its check (CRC)" in d["error"] for d in rec.skipped)
-    assert "DAMAGED" in format_report(analyze(rec))
+    assert any("fails its check (CRC)" in d["error"] and d["summary"] for d in rec.skipped)
+    (line,) = [ln for ln in format_report(analyze(rec)).splitlines() if ln.startswith("DAMAGED")]
+    # the index is not used, nothing is skipped: the line says so, not that bytes were skipped
+    assert "(the footer) and the summary section it points to fail their check (CRC)" in line
+    assert "by itself loses nothing" in line and "skipped" not in line
+
+
+def test_a_recording_joined_to_itself_is_read_once_and_said_to_be_so(tmp_path):
+    """``cat a.mcap a.mcap``: the second copy's footer points into the first copy, so its check
+    fails; the first copy is read record by record to its own end, the second is reported as
+    bytes after the end, and no count is doubled."""
+    path = small_chunks(tmp_path)
+    clean = analyze(path)
+    twice = tmp_path / "twice.mcap"
+    twice.write_bytes(path.read_bytes() * 2)
+    res = analyze(twice)
+    assert res["messages"] == clean["messages"] and res["gamma"] == clean["gamma"]
+    size = path.stat().st_size
+    assert sorted((d["offset"], bool(d.get("summary")), bool(d.get("trailing"))) for d in res["damaged"]) == [
+        (size, False, True), (2 * size - 37, True, False)]
+    report = [ln for ln in format_report(res).splitlines() if ln.startswith("DAMAGED")]
+    assert len(report) == 2 and not any("reading went on" in ln for ln in report), report
 
 
 def test_bytes_after_a_complete_recordings_end_are_said_and_cost_nothing(tmp_path):
