@@ -21,7 +21,7 @@ from typing import Any
 
 from shared.faults import COUNTERS
 
-from .recording import Recording, TopicData, read_recording, read_recordings
+from .recording import Progress, Recording, TopicData, read_recording, read_recordings
 from .report import format_report
 
 __all__ = ["Recording", "TopicData", "analyze", "clock_flights", "episode_coverage", "episode_paths", "format_report",
@@ -246,7 +246,7 @@ def _resolve_node(node: str | None, by_role: dict[str, set[str]]) -> str | None:
 
 
 def analyze(path: str | Path | Recording | list[str | Path], out_dir: str | Path | None = None,
-            episode: int | None = None) -> dict[str, Any]:
+            episode: int | None = None, progress: Progress | None = None) -> dict[str, Any]:
     """Analyse a recording (a path, several paths of one run's files, read as one by
     :func:`read_recordings`, or a :class:`Recording` already read).
 
@@ -265,12 +265,13 @@ def analyze(path: str | Path | Recording | list[str | Path], out_dir: str | Path
     between its first and last count as missing ticks of the leader's streams),
     ``truncated``, ``error``, ``runs``, ``duration_s``, ``messages``, ``liveliness``, ``links``
     (:func:`link_table`) and, with ``out_dir``, ``plots`` (name → PNG path). ``episode`` selects the episode of the
-    trajectory plot (default: the last one recorded).
+    trajectory plot (default: the last one recorded). ``progress`` is given the reading's
+    progress (:func:`evaluation.recording.read_recording`).
     """
     if isinstance(path, Recording):
         rec = path
     else:
-        rec = read_recordings(list(path) if isinstance(path, (list, tuple)) else [path])
+        rec = read_recordings(list(path) if isinstance(path, (list, tuple)) else [path], progress)
     topics: dict[str, Any] = {}
     nodes: Counter = Counter()
     node_times: dict[str, list[int]] = defaultdict(list)

@@ -19,6 +19,7 @@ import io
 import json
 import struct
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -32,6 +33,10 @@ from mcap.stream_reader import StreamReader
 from shared.schemas import SCHEMAS, MessageError, validate
 
 MAGIC = b"\x89MCAP0\r\n"
+PROGRESS_EVERY = 4096
+"""Messages between two calls of :func:`read_recording`'s ``progress``."""
+Progress = Callable[[Path, int, int], None]
+"""``progress(path, bytes read, file size)``."""
 CHUNK_OPCODE = 0x06
 """The opcode of an MCAP chunk record."""
 
@@ -82,14 +87,15 @@ class Recording:
         return sum(len(t.messages) for t in self.topics.values())
 
 
-def read_recordings(paths: list[str | Path]) -> Recording:
+def read_recordings(paths: list[str | Path], progress: Progress | None = None) -> Recording:
     """Several files of one run's recording (a recorder restarted with ``--new-file`` writes on in
     ``RUN.1.mcap``, ...) read as one: every topic's messages from all files, in log-time order;
     ``truncated`` and ``error`` are the last file's (the recording's end), ``orphans`` and the
     damaged records (each with its file) are summed, and :attr:`Recording.parts` says what each
     file held and how long nothing was recorded before it. Files are taken in the order they were
     written (by their first message), whatever the order given; a file given twice, or files of
-    different runs, are refused (ValueError). One path gives :func:`read_recording`'s result."""
+    different runs, are refused (ValueError). One path gives :func:`read_recording`'s result.
+    ``progress`` is passed on to :func:`read_recording` for each file."""
     if not paths:
         raise ValueError("no recording given")
     seen: set[Path] = set()
@@ -98,7 +104,7 @@ def read_recordings(paths: list[str | Path]) -> Recording:
         if real in seen:
             raise ValueError(f"{p} is given twice")
         seen.add(real)
-    recs = [read_recording(p) for p in paths]
+    recs = [read_recording(p, progress) for p in paths]
     if len(recs) == 1:
         return recs[0]
     runs = {str(r.path): sorted({t.split("/")[1] for t in r.topics if t.startswith("flock/") and t.count("/") >= 2})
@@ -171,7 +177,7 @@ def _node_of(topic: str, channel: Channel, schema: str | None) -> str | None:
         return None
 
 
-def read_recording(path: str | Path) -> Recording:
+def read_recording(path: str | Path, progress: Progress | None = None) -> Recording:
     """Read every message of an MCAP recording; raises ``ValueError`` if it is not an MCAP file
     at all, never for a truncated or damaged one.
 
@@ -179,7 +185,9 @@ def read_recording(path: str | Path) -> Recording:
     by the summary's chunk index, with the schemas and channels of the summary: a damaged chunk
     is skipped (:attr:`Recording.skipped`) and costs only its own messages. Any other file (a
     recorder killed before its footer, a damaged summary) is read sequentially, record by
-    record, up to the cut; a chunk that fails its CRC or decompression there is skipped too."""
+    record, up to the cut; a chunk that fails its CRC or decompression there is skipped too.
+    ``progress(path, bytes read, file size)``, if given, is called every
+    :data:`PROGRESS_EVERY` messages (a long file's reading takes seconds to minutes)."""
     path = Path(path)
     topics: dict[str, TopicData] = {}
     schemas: dict[int, Schema] = {}
@@ -187,7 +195,7 @@ def read_recording(path: str | Path) -> Recording:
     truncated = True
     error: str | None = None
     skipped: list[dict[str, Any]] = []
-    count = {"orphans": 0}
+    count = {"orphans": 0, "messages": 0}
     size = path.stat().st_size
 
     def take(record: Any) -> None:
@@ -212,6 +220,9 @@ def read_recording(path: str | Path) -> Recording:
                 topics[record.topic] = td
             channels[record.id] = td
         elif isinstance(record, Message):
+            count["messages"] += 1
+            if progress is not None and count["messages"] % PROGRESS_EVERY == 0:
+                progress(path, f.tell(), size)
             td = channels.get(record.channel_id)
             if td is None:
                 count["orphans"] += 1

@@ -6,6 +6,7 @@ import argparse
 import os
 import re
 import sys
+import time
 from pathlib import Path
 
 import click
@@ -273,6 +274,22 @@ def clean(remove_all, run_id, as_json):
                    "segments": rows})
 
 
+def reading_progress(first_after: float = 2.0, every: float = 2.0):
+    """A ``progress`` for :func:`evaluation.recording.read_recording` that says on standard error how
+    far the reading of a file is: once it has taken ``first_after`` s, then every ``every`` s (a
+    short file says nothing)."""
+    t0 = time.monotonic()
+    last = [t0 + first_after - every]
+
+    def say(path: Path, done: int, size: int) -> None:
+        now = time.monotonic()
+        if now - last[0] >= every:
+            last[0] = now
+            click.echo(f"reading {path.name}: {done / 1e6:.1f} of {size / 1e6:.1f} MB ({done / max(size, 1):.0%}), "
+                       f"{now - t0:.0f} s", err=True)
+    return say
+
+
 @click.command()
 @click.argument("recordings", nargs=-1, required=True,
                 type=click.Path(exists=True, dir_okay=False, path_type=Path))
@@ -295,7 +312,7 @@ def analyze(recordings, out_dir, episode, as_json):
     RUN.2.mcap, ...; `swarm up` lists them) are read as one recording: `swarm analyze RUN.mcap
     RUN.1.mcap`. Given one of them alone, it says which others there are. A file cut short (a
     recorder killed) is read up to its last complete chunk and said TRUNCATED; unreadable parts
-    are skipped and said DAMAGED.
+    are skipped and said DAMAGED. Reading a long file is reported on standard error every 2 s.
 
     The table, per topic: count; rate Hz (count - 1 over the topic's span of log times); max gap s
     (the longest interval between two of its messages); missing (ticks the stream owes by the
@@ -317,7 +334,7 @@ def analyze(recordings, out_dir, episode, as_json):
         raise click.UsageError("--episode chooses the trajectory plot's episode: give --out as well")
     recording = recordings[0] if len(recordings) == 1 else ", ".join(map(str, recordings))
     try:
-        result = run_analyze(list(recordings), out_dir, episode)
+        result = run_analyze(list(recordings), out_dir, episode, reading_progress())
     except KeyboardInterrupt:  # as `swarm up` and the nodes end on Ctrl-C (click's own: "Aborted!", status 1)
         click.echo(f"swarm analyze: interrupted; {recording} is left as it was", err=True)
         sys.exit(130)

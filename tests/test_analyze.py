@@ -418,3 +418,31 @@ def test_ctrl_c_on_swarm_analyze_ends_with_status_130(tmp_path, monkeypatch):
     monkeypatch.setattr(an, "analyze", interrupted)
     r = CliRunner().invoke(command, [str(path)])
     assert r.exit_code == 130 and "interrupted" in r.output and path.stat().st_size > 0, r.output
+
+
+def test_reading_a_long_recording_reports_its_progress(tmp_path, monkeypatch, capsys):
+    """read_recording calls ``progress`` every PROGRESS_EVERY messages with the bytes read so far,
+    rising to at most the file's size, on both ways of reading (by the summary's chunk index, and
+    record by record for a file cut short); swarm analyze's reporter prints it on standard error."""
+    from recording_helpers import cut_file, small_chunks
+
+    from evaluation import recording
+    from swarm_cli.swarm_commands import reading_progress
+
+    monkeypatch.setattr(recording, "PROGRESS_EVERY", 100)
+    path = small_chunks(tmp_path)  # 300 leader states
+    size = path.stat().st_size
+    for p in (path, cut_file(path, tmp_path / "cut.mcap", size - 100)):
+        calls: list[tuple] = []
+        rec = read_recording(p, lambda *a: calls.append(a))  # noqa: B023 - used at once
+        n = sum(len(t.messages) for t in rec.topics.values())
+        assert len(calls) == n // 100 and n >= 200, (p, n, calls)
+        done = [c[1] for c in calls]
+        assert all(c[0] == p and c[2] == p.stat().st_size for c in calls)
+        assert done == sorted(done) and 0 < done[0] and done[-1] <= p.stat().st_size
+    say = reading_progress(first_after=0.0, every=0.0)
+    say(path, 1_500_000, 3_000_000)
+    assert f"reading {path.name}: 1.5 of 3.0 MB (50%)" in capsys.readouterr().err
+    quiet = reading_progress()  # nothing before its first 2 s
+    quiet(path, 1, 2)
+    assert capsys.readouterr().err == ""
