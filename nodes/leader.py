@@ -581,7 +581,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             table.unlink()
     node.close({"node": node.name, "role": "leader", "episodes": int(node.counters["episodes"]), "ticks": ticks,
                 "tick_timeouts": timeouts, "seconds": elapsed, "ticks_per_s": ticks / elapsed if elapsed else 0.0,
-                "cpu_seconds": cpu, "keep_awake": spun,
+                "cpu_seconds": cpu, "keep_awake": spun, "rejoin_timeout": args.rejoin_timeout,
                 "first_episode": first, "table": how, "stopped": stopped, "startup_missing": startup_missing,
                 "checkpoints": int(node.counters["checkpoints"]),
                 "checkpoint_failed": int(node.counters["checkpoint_failed"]),

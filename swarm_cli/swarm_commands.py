@@ -133,10 +133,13 @@ class _NodeHelp(argparse.RawDescriptionHelpFormatter):
               help="Lockstep: N spinners at the lowest priority (SCHED_IDLE) keep the CPUs from halting between the "
                    "tick's messages, which raises the tick rate on VMs whose idle vCPUs wake slowly; the CPUs then "
                    "show as busy. Started and stopped by the leader (nodes/idler.py).")
+@click.option("--rejoin-timeout", type=FiniteRange(0), default=20.0, show_default=True,
+              help="When no follower is alive at an episode's start (all crashed, e.g. while --restart starts them "
+                   "again), how long the leader waits for one to come back before it flies on without followers [s].")
 @click.option("--json", "as_json", is_flag=True, help=JSON_HELP + " It holds every node's pid.")
 def up(episodes, followers, count, model_name, seed, alpha, planner_agents, planner_budget, planner_mode, plan_barrier,
        clock, speed, stride, baseline, run_id, out_dir, no_recorder, no_evaluator, deadline, faults, zenoh_config,
-       staleness, wire, restart, keep_awake, as_json):
+       staleness, wire, restart, keep_awake, rejoin_timeout, as_json):
     """Launch a whole swarm on this machine: leader, followers, planner, evaluator, recorder.
 
     Every node is its own process, talking over Zenoh (peers on loopback, no router, no
@@ -189,7 +192,7 @@ def up(episodes, followers, count, model_name, seed, alpha, planner_agents, plan
                    speed=speed, stride=stride,
                    baseline=baseline, out=out_dir, recorder=not no_recorder, evaluator=not no_evaluator, faults=faults,
                    staleness=staleness, deadline=deadline, zenoh_config=zenoh_config, wire=wire,
-                   restart=restart, keep_awake=keep_awake)
+                   restart=restart, keep_awake=keep_awake, rejoin_timeout=rejoin_timeout)
     from .swarm_up import LaunchError, check_out
 
     try:

@@ -60,6 +60,8 @@ class UpConfig:
     """Restart a node that exits with an error (a crash) up to this many times while the run lasts."""
     keep_awake: int = 0
     """Spinners the leader keeps at SCHED_IDLE for a lockstep run (``--keep-awake``, nodes/idler.py)."""
+    rejoin_timeout: float = 20.0
+    """How long the leader waits for a follower to come back when none is alive at an episode's start."""
 
 
 @dataclass
@@ -298,7 +300,7 @@ def launch(cfg: UpConfig, say) -> dict[str, Any]:
     leader_args = [*common, "--node", "leader", "--zenoh-listen", endpoint, *model, "--clock", cfg.clock, "--speed",
                    str(cfg.speed), "--deadline", str(cfg.deadline), "--wait-followers", str(cfg.followers),
                    "--wait-nodes", wait_roles, "--table", table_name, "--eval-barrier",
-                   str(cfg.stride if cfg.evaluator else 0)]
+                   str(cfg.stride if cfg.evaluator else 0), "--rejoin-timeout", str(cfg.rejoin_timeout)]
     if cfg.plan_barrier and cfg.planner:
         leader_args.append("--plan-barrier")
     if cfg.keep_awake:

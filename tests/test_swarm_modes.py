@@ -113,7 +113,7 @@ def test_ctrl_c_stops_every_node_and_removes_the_segment(tmp_path):
 
     run = f"int{os.getpid()}"
     cmd = [sys.executable, "-m", "swarm_cli.main", "up", "--episodes", "500", "--followers", "2", "--planner-agents",
-           "2000", "--run", run, "--out", str(tmp_path), "--json", "--keep-awake", "1"]
+           "2000", "--run", run, "--out", str(tmp_path), "--json", "--keep-awake", "1", "--rejoin-timeout", "7.5"]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     t_end = time.time() + 120
     seen = ""
@@ -137,6 +137,7 @@ def test_ctrl_c_stops_every_node_and_removes_the_segment(tmp_path):
     assert not Path(f"/dev/shm/flocking-{run}").exists()
     # ... and went with it
     assert str(s["pids"]["leader"]) == leader[0] and s["leader"]["keep_awake"] <= 1
+    assert s["leader"]["rejoin_timeout"] == 7.5  # swarm up's --rejoin-timeout reached the leader
     assert _cmdlines_with(b"nodes.idler\0" + leader[0].encode()) == []
 
 
