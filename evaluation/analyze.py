@@ -129,9 +129,15 @@ def _tick_gaps(messages: list[tuple[int, dict[str, Any]]], schema: str | None = 
 
     ``departures`` (log times at which the sending node's liveliness token went, for a follower
     node's streams): a stream that stops because its node left (killed, or stopped) owes nothing
-    after its last message of that flight; such ends are listed as ``left`` ({episode, after},
-    and flight, follower), not counted missing."""
+    after its last message of that flight; such ends are listed as ``left`` ({episode, after, back},
+    and flight, follower), not counted missing; ``back`` is where the stream's next message is
+    ({episode, tick}: the node came back, e.g. restarted), or None."""
     flights = flights or {}
+    by_uav: dict[tuple, list[tuple[int, int, int]]] = defaultdict(list)  # (agent, follower) -> (t, episode, tick)
+    for t, m in messages:
+        by_uav[(m.get("agent"), m.get("follower"))].append((t, m["episode"], m["tick"]))
+    for v in by_uav.values():
+        v.sort()
     starts_all = sorted(t for fls in flights.values() for t, _ in fls)
     groups: dict[tuple, list[tuple[int, int]]] = defaultdict(list)
     for t, m in messages:
@@ -163,7 +169,7 @@ def _tick_gaps(messages: list[tuple[int, dict[str, Any]]], schema: str | None = 
                 j["flight"] = fl
             jumps.append(j)
 
-    for (episode, fl, _agent, follower), seen in sorted(groups.items(), key=lambda kv: repr(kv[0])):
+    for (episode, fl, agent, follower), seen in sorted(groups.items(), key=lambda kv: repr(kv[0])):
         ticks = [tick for _, tick in seen]
         prev = None
         for tk in ticks:
@@ -190,7 +196,10 @@ def _tick_gaps(messages: list[tuple[int, dict[str, Any]]], schema: str | None = 
                 t_last < starts_all[-1] else float("inf")
             if any(t_last <= d < t_next for d in departures or ()):  # its node left: not a loss
                 if len(left) < MAX_JUMPS:
-                    item = {"episode": episode, "after": uniq[-1]}
+                    later = by_uav[(agent, follower)]
+                    i = bisect.bisect_right(later, (t_last, float("inf"), float("inf")))
+                    back = {"episode": later[i][1], "tick": later[i][2]} if i < len(later) else None
+                    item = {"episode": episode, "after": uniq[-1], "back": back}
                     if follower is not None:
                         item["follower"] = follower
                     if fl:

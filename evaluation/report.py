@@ -91,8 +91,10 @@ def format_report(result: dict[str, Any]) -> str:
                          f"({j['missing']} missing)")
         for j in g.get("left", ()):
             who = f" follower {j['follower']}" if "follower" in j else ""
+            b = j.get("back")
+            back = f"; back in episode {b['episode']} at tick {b['tick']}" if b else "; not back in this recording"
             lines.append(f"  left: {t}{who} episode {j['episode']}: ends after tick {j['after']}, when its node left "
-                         "(not counted missing)")
+                         f"(not counted missing){back}")
         if g.get("duplicates") or g.get("out_of_order"):
             lines.append(f"  {t}: {g['duplicates']} duplicate and {g['out_of_order']} out-of-order ticks")
     lines.append("")

@@ -287,9 +287,10 @@ def test_a_follower_that_left_mid_episode_owes_nothing_after_it_left(tmp_path):
     rec.stop()
     res = analyze(path)
     g1, g2 = res["gaps"][K.ack("f1")], res["gaps"][K.ack("f2")]
-    assert g1["missing_ticks"] == 0 and g1["left"] == [{"episode": 0, "after": 10}]
+    assert g1["missing_ticks"] == 0 and g1["left"] == [{"episode": 0, "after": 10, "back": None}]
     assert g2["missing_ticks"] == 1 and "left" not in g2
-    assert "episode 0: ends after tick 10, when its node left" in format_report(res)
+    assert ("episode 0: ends after tick 10, when its node left (not counted missing); not back in this recording"
+            in format_report(res))
     # a follower gone only after the episode, its end lost before: that is a loss
     path2 = tmp_path / "late.mcap"
     rec, feed = _recording(path2)
@@ -446,3 +447,24 @@ def test_reading_a_long_recording_reports_its_progress(tmp_path, monkeypatch, ca
     quiet = reading_progress()  # nothing before its first 2 s
     quiet(path, 1, 2)
     assert capsys.readouterr().err == ""
+
+
+def test_a_follower_that_left_and_came_back_is_said_to_be_back(tmp_path):
+    """f1 leaves during tick 10 of episode 0 and comes back (restarted) for episode 1, from its
+    tick 0: its leaving is listed with where it is back, and nothing is counted missing."""
+    path = tmp_path / "back.mcap"
+    rec, feed = _recording(path)
+    for e in (0, 1):
+        feed(K.clock, clock_of(e, "start"))
+        for k in range(31):
+            now = feed(K.leader_state, encode("leader_state", RUN, **leader_fields(k, e)))
+            if e == 1 or k <= 10:
+                now = feed(K.ack("f1"), encode("ack", RUN, node="f1", episode=e, tick=k, followers=1, learning=1))
+            if (e, k) == (0, 10):
+                rec.feed_liveliness(K.alive("follower", "f1"), "delete", now + 1)
+        feed(K.clock, clock_of(e, "end"))
+    rec.stop()
+    res = analyze(path)
+    g1 = res["gaps"][K.ack("f1")]
+    assert g1["missing_ticks"] == 0 and g1["left"] == [{"episode": 0, "after": 10, "back": {"episode": 1, "tick": 0}}]
+    assert "when its node left (not counted missing); back in episode 1 at tick 0" in format_report(res)
