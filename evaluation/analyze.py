@@ -133,11 +133,7 @@ def _tick_gaps(messages: list[tuple[int, dict[str, Any]]], schema: str | None = 
     and flight, follower), not counted missing; ``back`` is where the stream's next message is
     ({episode, tick}: the node came back, e.g. restarted), or None."""
     flights = flights or {}
-    by_uav: dict[tuple, list[tuple[int, int, int]]] = defaultdict(list)  # (agent, follower) -> (t, episode, tick)
-    for t, m in messages:
-        by_uav[(m.get("agent"), m.get("follower"))].append((t, m["episode"], m["tick"]))
-    for v in by_uav.values():
-        v.sort()
+    by_uav: dict[tuple, list[tuple[int, int, int]]] = {}  # (agent, follower) -> (t, episode, tick), once needed
     starts_all = sorted(t for fls in flights.values() for t, _ in fls)
     groups: dict[tuple, list[tuple[int, int]]] = defaultdict(list)
     for t, m in messages:
@@ -196,10 +192,16 @@ def _tick_gaps(messages: list[tuple[int, dict[str, Any]]], schema: str | None = 
                 t_last < starts_all[-1] else float("inf")
             if any(t_last <= d < t_next for d in departures or ()):  # its node left: not a loss
                 if len(left) < MAX_JUMPS:
+                    if not by_uav:
+                        for t, m in messages:
+                            by_uav.setdefault((m.get("agent"), m.get("follower")), []).append(
+                                (t, m["episode"], m["tick"]))
+                        for v in by_uav.values():
+                            v.sort()
                     later = by_uav[(agent, follower)]
                     i = bisect.bisect_right(later, (t_last, float("inf"), float("inf")))
-                    back = {"episode": later[i][1], "tick": later[i][2]} if i < len(later) else None
-                    item = {"episode": episode, "after": uniq[-1], "back": back}
+                    again = {"episode": later[i][1], "tick": later[i][2]} if i < len(later) else None
+                    item = {"episode": episode, "after": uniq[-1], "back": again}
                     if follower is not None:
                         item["follower"] = follower
                     if fl:

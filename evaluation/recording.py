@@ -149,7 +149,7 @@ def read_recordings(paths: list[str | Path], progress: Progress | None = None) -
     for r in recs:
         times = [t for td in r.topics.values() for t in (td.messages[0][0], td.messages[-1][0]) if td.messages]
         parts.append({"path": str(r.path), "messages": r.message_count, "truncated": r.truncated, "error": r.error,
-                      "damaged": len(r.skipped),
+                      "damaged": sum(1 for d in r.skipped if not d.get("summary")),  # a failed index loses nothing
                       "gap_before_s": (min(times) - prev_end) / 1e9 if times and prev_end is not None else None})
         prev_end = max(times) if times else prev_end
     return Recording(recs[0].path, topics, last.truncated, last.error, sum(r.orphans for r in recs), skipped, parts)

@@ -31,13 +31,14 @@ def format_report(result: dict[str, Any]) -> str:
              f"{result['duration_s']:.2f} s, runs {', '.join(result['runs']) or '-'}"]
     for part in result.get("files") or []:
         state = ("cut short (TRUNCATED)" if part["truncated"] else "complete") + (
-            f", {part['damaged']} damaged records skipped" if part["damaged"] else "")
+            f", {part['damaged']} damaged part(s) left out (DAMAGED below)" if part["damaged"] else "")
         gap = part.get("gap_before_s")
         after = f"; nothing recorded for {gap:.2f} s before it" if gap is not None and gap > 0 else ""
         lines.append(f"  file {part['path']}: {part['messages']} messages, {state}{after}")
     if result["truncated"]:
         lines.append(f"TRUNCATED (no footer; read up to the last complete chunk): {result.get('error') or ''}".rstrip())
-    for d in result.get("damaged") or []:
+    order = {part["path"]: i for i, part in enumerate(files)}  # by file, as written, then by offset
+    for d in sorted(result.get("damaged") or [], key=lambda d: (order.get(d.get("file"), 0), d["offset"])):
         span = f"bytes {d['offset']}..{d['offset'] + d['bytes'] - 1}"
         if d.get("summary"):  # the index failed its check: nothing is skipped, the records are read one by one
             lines.append(f"DAMAGED: {span} (the footer) and the summary section it points to fail their check (CRC) "

@@ -134,8 +134,9 @@ class _NodeHelp(argparse.RawDescriptionHelpFormatter):
                    "tick's messages, which raises the tick rate on VMs whose idle vCPUs wake slowly; the CPUs then "
                    "show as busy. Started and stopped by the leader (nodes/idler.py).")
 @click.option("--rejoin-timeout", type=FiniteRange(0), default=20.0, show_default=True,
-              help="When no follower is alive at an episode's start (all crashed, e.g. while --restart starts them "
-                   "again), how long the leader waits for one to come back before it flies on without followers [s].")
+              help="Lockstep: when no follower is alive at an episode's start (all crashed, e.g. while --restart "
+                   "starts them again), how long the leader waits for one to come back before it flies on without "
+                   "followers [s]. A real-time clock flies on at once.")
 @click.option("--json", "as_json", is_flag=True, help=JSON_HELP + " It holds every node's pid.")
 def up(episodes, followers, count, model_name, seed, alpha, planner_agents, planner_budget, planner_mode, plan_barrier,
        clock, speed, stride, baseline, run_id, out_dir, no_recorder, no_evaluator, deadline, faults, zenoh_config,

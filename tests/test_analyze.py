@@ -288,6 +288,7 @@ def test_a_follower_that_left_mid_episode_owes_nothing_after_it_left(tmp_path):
     res = analyze(path)
     g1, g2 = res["gaps"][K.ack("f1")], res["gaps"][K.ack("f2")]
     assert g1["missing_ticks"] == 0 and g1["left"] == [{"episode": 0, "after": 10, "back": None}]
+    assert g1["out_of_order"] == 0 and g1["duplicates"] == 0
     assert g2["missing_ticks"] == 1 and "left" not in g2
     assert ("episode 0: ends after tick 10, when its node left (not counted missing); not back in this recording"
             in format_report(res))
@@ -447,11 +448,23 @@ def test_reading_a_long_recording_reports_its_progress(tmp_path, monkeypatch, ca
     quiet = reading_progress()  # nothing before its first 2 s
     quiet(path, 1, 2)
     assert capsys.readouterr().err == ""
+    # swarm analyze gives its reporter to the reading: the lines go to standard error, the JSON
+    # stays alone on standard output
+    from click.testing import CliRunner
+
+    import swarm_cli.swarm_commands as sc
+
+    monkeypatch.setattr(sc, "reading_progress", lambda: reading_progress(first_after=0.0, every=0.0))
+    r = CliRunner().invoke(sc.analyze, [str(path), "--json"])
+    assert r.exit_code == 0, r.output
+    assert r.stderr.count(f"reading {path.name}: ") == 3 and json.loads(r.stdout)["messages"] == 300
 
 
 def test_a_follower_that_left_and_came_back_is_said_to_be_back(tmp_path):
     """f1 leaves during tick 10 of episode 0 and comes back (restarted) for episode 1, from its
-    tick 0: its leaving is listed with where it is back, and nothing is counted missing."""
+    tick 0, where two of its acks arrive swapped: its leaving is listed with where it is back,
+    nothing is counted missing, and the swap is counted out of order (once, the counter of
+    which ``back`` must not be taken for)."""
     path = tmp_path / "back.mcap"
     rec, feed = _recording(path)
     for e in (0, 1):
@@ -459,7 +472,8 @@ def test_a_follower_that_left_and_came_back_is_said_to_be_back(tmp_path):
         for k in range(31):
             now = feed(K.leader_state, encode("leader_state", RUN, **leader_fields(k, e)))
             if e == 1 or k <= 10:
-                now = feed(K.ack("f1"), encode("ack", RUN, node="f1", episode=e, tick=k, followers=1, learning=1))
+                tick = {(1, 3): 4, (1, 4): 3}.get((e, k), k)
+                now = feed(K.ack("f1"), encode("ack", RUN, node="f1", episode=e, tick=tick, followers=1, learning=1))
             if (e, k) == (0, 10):
                 rec.feed_liveliness(K.alive("follower", "f1"), "delete", now + 1)
         feed(K.clock, clock_of(e, "end"))
@@ -467,4 +481,7 @@ def test_a_follower_that_left_and_came_back_is_said_to_be_back(tmp_path):
     res = analyze(path)
     g1 = res["gaps"][K.ack("f1")]
     assert g1["missing_ticks"] == 0 and g1["left"] == [{"episode": 0, "after": 10, "back": {"episode": 1, "tick": 0}}]
-    assert "when its node left (not counted missing); back in episode 1 at tick 0" in format_report(res)
+    assert g1["out_of_order"] == 1 and g1["duplicates"] == 0
+    report = format_report(res)
+    assert "when its node left (not counted missing); back in episode 1 at tick 0" in report
+    assert f"{K.ack('f1')}: 0 duplicate and 1 out-of-order ticks" in report

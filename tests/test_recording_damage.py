@@ -222,6 +222,22 @@ def test_a_recording_joined_to_itself_is_read_once_and_said_to_be_so(tmp_path):
         (size, False, True), (2 * size - 37, True, False)]
     report = [ln for ln in format_report(res).splitlines() if ln.startswith("DAMAGED")]
     assert len(report) == 2 and not any("reading went on" in ln for ln in report), report
+    assert "follow the recording's end" in report[0] and "(the footer)" in report[1]  # by offset
+    # the second file of a restarted recorder joined to itself: its line counts the bytes left
+    # out, not the index that was not used
+    parts = []
+    for n, (lo, hi) in enumerate(((0, 100), (100, 200))):
+        part = tmp_path / (f"{RUN}.mcap" if n == 0 else f"{RUN}.{n}.mcap")
+        rec = recmod.Recorder(RUN, part, None, chunk_size=2048, flush_interval=None)
+        rec.start()
+        for i in range(lo, hi):
+            rec.feed(K.leader_state, encode("leader_state", RUN, **leader_fields(i)), T0 + i * 1_000_000)
+        rec.stop()
+        parts.append(part)
+    parts[1].write_bytes(parts[1].read_bytes() * 2)
+    res = analyze(parts)
+    assert res["messages"] == 200 and [f["damaged"] for f in res["files"]] == [0, 1]
+    assert f"file {parts[1]}: 100 messages, complete, 1 damaged part(s) left out" in format_report(res)
 
 
 def test_bytes_after_a_complete_recordings_end_are_said_and_cost_nothing(tmp_path):
