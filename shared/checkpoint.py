@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .qtable import LAYOUT_VERSION
+from .table_header import LAYOUT_VERSION
 
 __all__ = ["CHECKPOINT_KEYS", "Checkpoint", "checkpoint_fields", "checkpoint_label", "load_checkpoint",
            "write_checkpoint"]

@@ -20,7 +20,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .qtable import HEADER_SIZE, NAME_PREFIX, SHM_DIR, _pid_alive, _shm_unlink, read_header
+from .qtable import SHM_DIR, _pid_alive, _shm_unlink
+from .table_header import HEADER_SIZE, NAME_PREFIX, read_header
 
 __all__ = ["GRACE_S", "clean_stale", "list_segments", "mapped_by"]
 

@@ -1,6 +1,7 @@
 """The shared Q-table: header layout, permissions, ownership across processes, Hogwild writers
-and stale-segment housekeeping (shared/qtable.py); checkpoints are in test_checkpoint.py, the
-table's 2-MB pages (shared/pages.py) in test_pages.py."""
+and stale-segment housekeeping (shared/qtable.py, its header shared/table_header.py, and
+shared/segments.py); checkpoints are in test_checkpoint.py, the table's 2-MB pages
+(shared/pages.py) in test_pages.py."""
 
 from __future__ import annotations
 
