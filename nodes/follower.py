@@ -43,7 +43,8 @@ def attach_table(name: str, run: str, timeout: float, writer: bool = True, node:
     """Attach to the shared table ``name``, waiting up to ``timeout`` s for it to appear and for
     its creator to finish its header. A node stopped meanwhile (Ctrl-C, SIGTERM) closes and exits
     at once, with 128 + the signal's number (:func:`nodes.common.stop_status`)."""
-    from shared.qtable import SharedQTable, TableNotReady
+    from shared.qtable import SharedQTable
+    from shared.table_header import TableNotReady
 
     t0 = time.time()
     t_end, said = t0 + timeout, t0 - 8.0  # the first word after 2 s of waiting, then every 10 s

@@ -119,7 +119,7 @@ def check_args(args: argparse.Namespace) -> None:
     if (args.create_table or args.resume) and not args.table:
         bad("--create-table and --resume need --table NAME (e.g. flocking-<run>)")
     if args.table:
-        from shared.qtable import validate_name
+        from shared.table_header import validate_name
 
         try:
             validate_name(args.table)

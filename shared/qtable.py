@@ -97,13 +97,8 @@ from . import pages
 from .table_header import (
     CREATOR_WORD,
     DATA_OFFSET,
-    DTYPE_FLOAT32,
     EPISODE_WORD,
-    HEADER_FORMAT,
     HEADER_SIZE,
-    LAYOUT_VERSION,
-    MAGIC,
-    NAME_PREFIX,
     WRITERS_WORD,
     Header,
     TableNotReady,
@@ -119,21 +114,7 @@ try:  # the module CPython's SharedMemory uses; POSIX only
 except ImportError:  # pragma: no cover - non-POSIX
     _posixshmem = None
 
-__all__ = [
-    "DATA_OFFSET",
-    "DTYPE_FLOAT32",
-    "HEADER_FORMAT",
-    "HEADER_SIZE",
-    "LAYOUT_VERSION",
-    "MAGIC",
-    "NAME_PREFIX",
-    "SHM_DIR",
-    "SharedQTable",
-    "TableNotReady",
-    "read_header",
-    "table_pages_note",
-    "validate_name",
-]
+__all__ = ["SHM_DIR", "SharedQTable", "table_pages_note"]  # the header's names: shared.table_header
 
 SHM_DIR = Path("/dev/shm")
 """Where Linux exposes POSIX shared memory (used for listing and the mode check)."""

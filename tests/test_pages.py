@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 from test_qtable import CHILD_ENV, SMALL, _exists, _name, _remove
 
-from shared.qtable import DATA_OFFSET, SHM_DIR, SharedQTable
+from shared.qtable import SHM_DIR, SharedQTable
+from shared.table_header import DATA_OFFSET
 from swarm.grid import Q_SHAPE
 
 pytestmark = pytest.mark.skipif(not SHM_DIR.is_dir(), reason="needs /dev/shm (Linux POSIX shared memory)")

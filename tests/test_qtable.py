@@ -17,8 +17,9 @@ from uuid import uuid4
 import numpy as np
 import pytest
 
-from shared.qtable import DATA_OFFSET, SHM_DIR, SharedQTable, TableNotReady
+from shared.qtable import SHM_DIR, SharedQTable
 from shared.segments import GRACE_S, clean_stale, list_segments, verdict
+from shared.table_header import DATA_OFFSET, TableNotReady
 from swarm.grid import Q_SHAPE
 
 pytestmark = pytest.mark.skipif(not SHM_DIR.is_dir(), reason="needs /dev/shm (Linux POSIX shared memory)")
