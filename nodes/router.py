@@ -66,5 +66,6 @@ def run_from_args(args: argparse.Namespace, env: dict[str, str] | None = None) -
     with zenoh.open(config) as session:
         print(json.dumps({"role": "router", "listen": endpoints, "config_file": config_file,
                           "zid": str(session.info.zid())}), flush=True)
-        stop.wait()
+        while not stop.wait(0.5):  # back in the interpreter twice a second, where signal handlers run
+            pass
     return 0

@@ -128,8 +128,11 @@ def test_a_router_with_a_config_file_listens_where_it_is_told(tmp_path):
         finally:
             if client is not None:
                 client.close()
+            t_stop = time.monotonic()
             out, err = _stop(router)
-        assert router.returncode == 0, err[-2000:]
+        # a router that SIGTERM did not end within _stop's 20 s is killed (-9): say in which case, and how long
+        assert router.returncode == 0, (how, router.returncode, f"{time.monotonic() - t_stop:.1f} s", out[-500:],
+                                        err[-2000:])
 
 
 # --- user/password, through swarm up --------------------------------------------------------
